@@ -148,6 +148,46 @@ def bench_cpu(scene, B, queries, max_frames, gl_ok):
     return out
 
 
+def _render_worker(args):
+    """One process of the all-cores anchor: its own MjModel, MjData and mujoco.Renderer, n frames at 224²."""
+    scene, qposes = args
+    m = d1_hand.mj_model() if scene == "d1" else d2_fingers.mj_model()
+    d = mujoco.MjData(m)
+    r = mujoco.Renderer(m, 224, 224)
+    try:
+        r.update_scene(d, camera="front")
+        r.render()  # context + first-frame costs stay out of the timing
+        t0 = time.perf_counter()
+        for q in qposes:
+            d.qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_camlight(m, d)
+            r.update_scene(d, camera="front")
+            r.render()
+        return len(qposes), time.perf_counter() - t0
+    finally:
+        r.close()
+
+
+def bench_renderer_all_cores(scene, frames_per_proc, procs):
+    """Aggregate 224² frames/s of ``procs`` processes, each with its own ``mujoco.Renderer`` (the anchor a user
+    gets from every CPU core of the host). Aggregate = total frames / the slowest process's render time."""
+    import multiprocessing as mp
+
+    m = d1_hand.mj_model() if scene == "d1" else d2_fingers.mj_model()
+    rng = np.random.default_rng(1)
+    lo, hi = m.jnt_range[:, 0] * 0.5, m.jnt_range[:, 1] * 0.5
+    work = []
+    for _ in range(procs):
+        q = np.zeros((frames_per_proc, m.nq))
+        q[:, : len(lo)] = rng.uniform(lo, hi, (frames_per_proc, len(lo)))
+        work.append((scene, q))
+    with mp.get_context("spawn").Pool(procs) as pool:
+        res = pool.map(_render_worker, work)
+    n = sum(r[0] for r in res)
+    return {"renderer_all_cores_frames_per_s": n / max(r[1] for r in res), "renderer_procs": procs}
+
+
 def _gl_available():
     try:
         m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='0.1'/></worldbody></mujoco>")
@@ -174,6 +214,9 @@ def main(argv=None):
     ap.add_argument("--render-chunk", type=int, default=512, help="worlds per lax.map step when rendering")
     ap.add_argument("--baseline-max-frames", type=int, default=2048)
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--renderer-procs", type=int, default=None,
+                    help="processes for the all-cores mujoco.Renderer anchor (default: os.cpu_count(); 0 = skip)")
+    ap.add_argument("--renderer-frames", type=int, default=400, help="frames per process for that anchor")
     ap.add_argument("--force-large-cpu", action="store_true", help="allow B > 128 on CPU (may deadlock)")
     ap.add_argument("--cache-dir", type=str, default=None, help="JAX persistent compilation cache")
     ap.add_argument("--out", type=str, default=None, help="JSON output path")
@@ -206,6 +249,16 @@ def main(argv=None):
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
 
+    procs = os.cpu_count() if args.renderer_procs is None else args.renderer_procs
+    allcores = {}
+    if gl_ok and procs and not args.no_baseline:
+        for scene in args.scenes.split(","):
+            allcores[scene] = bench_renderer_all_cores(scene, args.renderer_frames, procs)
+            best = max(r["obs_frames_per_s"] for r in rows if r["scene"] == scene)
+            allcores[scene]["best_jax_obs_frames_per_s"] = best
+            allcores[scene]["ratio"] = best / allcores[scene]["renderer_all_cores_frames_per_s"]
+            print(json.dumps({"scene": scene, **allcores[scene]}), file=sys.stderr, flush=True)
+
     print(f"\nDevice: {dev.device_kind} ({dev.platform}); CPU threads for the baseline: {os.cpu_count()}; "
           f"{queries} queries x 8 bins per env call; obs = 256^2 ray cast -> crop 243 -> 224^2"
           + ("" if gl_ok else f"; mujoco.Renderer unavailable ({gl_err})"))
@@ -216,6 +269,10 @@ def main(argv=None):
         print(f"| {r['scene']} | {r['batch']} | {_fmt(r['steps_per_s_kinematic'])} | {_fmt(r['steps_per_s_actuated'])} "
               f"| {_fmt(r.get('rollout_steps_per_s'))} | {_fmt(r.get('ratio_steps_actuated'))} "
               f"| {_fmt(r['obs_frames_per_s'])} | {_fmt(r.get('renderer_frames_per_s'))} | {_fmt(r.get('ratio_frames'))} |")
+    for scene, r in allcores.items():
+        print(f"\n{scene}: mujoco.Renderer on {r['renderer_procs']} processes: "
+              f"{r['renderer_all_cores_frames_per_s']:,.0f} frames/s (224²); best JAX obs "
+              f"{r['best_jax_obs_frames_per_s']:,.0f} frames/s; ratio {r['ratio']:.2f}x")
     if args.out:
         meta = {
             "device": str(dev.device_kind),
@@ -230,7 +287,7 @@ def main(argv=None):
             "gl": gl_ok or gl_err,
         }
         with open(args.out, "w") as f:
-            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+            json.dump({"meta": meta, "rows": rows, "renderer_all_cores": allcores}, f, indent=2)
 
 
 if __name__ == "__main__":
