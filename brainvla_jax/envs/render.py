@@ -40,6 +40,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from brainvla_jax.envs import gl_backend
+
 # MuJoCo geom type ids (mjtGeom).
 PLANE, HFIELD, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX = 0, 1, 2, 3, 4, 5, 6
 SUPPORTED_TYPES = (PLANE, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX)
@@ -84,6 +86,9 @@ class RenderParams:
     height: int = struct.field(pytree_node=False, default=RENDER_SIZE)
     width: int = struct.field(pytree_node=False, default=RENDER_SIZE)
     type_slices: tuple = struct.field(pytree_node=False, default=())
+    # None: ray cast in JAX. Else the key of a host copy of the model drawn by MuJoCo's OpenGL renderer
+    # (``gl_backend``, CPU hosts); the geometry fields above stay filled either way.
+    gl_key: str | None = struct.field(pytree_node=False, default=None)
 
 
 def _camera_id(mj_model: mujoco.MjModel, camera: str | int) -> int:
@@ -99,7 +104,8 @@ def _camera_id(mj_model: mujoco.MjModel, camera: str | int) -> int:
 
 
 def make_render_params(
-    mj_model: mujoco.MjModel, camera: str | int = "front", height: int = RENDER_SIZE, width: int = RENDER_SIZE
+    mj_model: mujoco.MjModel, camera: str | int = "front", height: int = RENDER_SIZE, width: int = RENDER_SIZE,
+    backend: str = "jax",
 ) -> RenderParams:
     """Extract geoms (type, size, colour, material), lights and the camera from a compiled model.
 
@@ -107,6 +113,9 @@ def make_render_params(
       mj_model: ``mujoco.MjModel`` (static geometry; poses come per call).
       camera: camera name or index.
       height, width: output resolution (static).
+      backend: ``"jax"`` (the ray caster), ``"mujoco"`` (MuJoCo's OpenGL renderer through a host callback,
+        same pixels within the parity thresholds) or ``"auto"`` (``"mujoco"`` on CPU-only JAX when a headless
+        GL context exists); see ``gl_backend``.
     Raises:
       ValueError: for unsupported content (mesh/hfield geoms, textures, partial transparency,
         image lights), an unknown camera or a bad resolution.
@@ -198,6 +207,7 @@ def make_render_params(
         height=int(height),
         width=int(width),
         type_slices=tuple(slices),
+        gl_key=gl_backend.register(m) if gl_backend.resolve(backend) == "mujoco" else None,
     )
 
 
@@ -371,6 +381,8 @@ def render(rparams: RenderParams, geom_xpos, geom_xmat, cam_xpos, cam_xmat):
       rgb uint8 [H, W, 3], seg int32 [H, W] (MuJoCo geom id of the visible geom, -1 for background).
     """
     H, W = rparams.height, rparams.width
+    if rparams.gl_key is not None:
+        return gl_backend.render(rparams, geom_xpos, geom_xmat, cam_xpos, cam_xmat)
     if not rparams.type_slices:
         return jnp.zeros((H, W, 3), jnp.uint8), jnp.full((H, W), -1, jnp.int32)
     t, hit, k, n, dw = _trace(rparams, geom_xpos, geom_xmat, cam_xpos, cam_xmat)
@@ -541,14 +553,17 @@ def gl_render_qpos(mj_model: mujoco.MjModel, qpos, mocap_pos, camera="front", he
 # Environment observations.
 
 
-def scene_render_params(scene: str, camera: str = "front", height: int = RENDER_SIZE, width: int = RENDER_SIZE):
-    """``make_render_params`` for the project's scenes ``"d1"`` / ``"d2"``."""
+def scene_render_params(scene: str, camera: str = "front", height: int = RENDER_SIZE, width: int = RENDER_SIZE,
+                        backend: str | None = None):
+    """``make_render_params`` for the project's scenes ``"d1"`` / ``"d2"``; ``backend`` defaults to
+    ``BRAINVLA_RENDERER`` or ``"auto"`` (MuJoCo's renderer on CPU-only hosts with GL, else the ray caster)."""
     from brainvla_jax.envs import d1_hand, d2_fingers
 
     models = {"d1": d1_hand.mj_model, "d2": d2_fingers.mj_model}
     if scene not in models:
         raise ValueError(f"unknown scene {scene!r}; expected one of {tuple(models)}")
-    return make_render_params(models[scene](), camera, height, width)
+    return make_render_params(models[scene](), camera, height, width,
+                              backend=gl_backend.default_backend() if backend is None else backend)
 
 
 def render_state(env_params, rparams: RenderParams, state):
