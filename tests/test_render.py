@@ -283,7 +283,7 @@ def test_observe_shape_and_no_recompile():
     the silent recompile of platform.md, shown here too so that the advice stays true."""
     scene = "d2"
     p = _params(scene)
-    rp = R.scene_render_params(scene, "front")
+    rp = R.scene_render_params(scene, "front", backend="jax")  # the ray caster's observe
     obs = jax.jit(jax.vmap(R.observe, in_axes=(None, None, 0)))
     states = jax.tree_util.tree_map(lambda x: x[:4], _states(scene))
     host = jax.tree_util.tree_map(np.asarray, states)

@@ -25,7 +25,8 @@ and get segmentation id -1.
 
 Observation transform (the paper's preprocessing): render at 256x256, center crop 90 % of the
 *area* (side ``round(256 * sqrt(0.9)) = 243``, offset ``(256 - 243) // 2 = 6`` from the top/left),
-resize to 224x224 with antialiased bilinear filtering (``jax.image.resize``) **(ours: filter;
+resize to 224x224 with antialiased bilinear filtering (``jax.image.resize``'s kernel, applied as its
+K <= 3 nonzero taps per output sample) **(ours: filter;
 the paper's appendix says "resized to 256x256" — the design's 224 input of OpenVLA wins)**.
 """
 
@@ -462,8 +463,27 @@ def observation_transform(rgb, out_size: int = OBS_SIZE, area: float = CROP_AREA
     side = crop_side(size, area)
     off = (size - side) // 2
     crop = rgb[..., off : off + side, off : off + side, :].astype(jnp.float32)
-    out = jax.image.resize(crop, crop.shape[:-3] + (out_size, out_size, 3), method="bilinear", antialias=True)
+    idx, w = _resample_taps(side, int(out_size))
+    # Separable: rows then columns, each output pixel a K-tap weighted sum (K <= 3 for 243 -> 224), written as
+    # K constant-index gathers (measured on 2 CPU cores: 4.6x faster than the dense resize, 2.5x than a matmul).
+    K = idx.shape[1]
+    rows = sum(crop[..., idx[:, k], :, :] * w[:, k, None, None] for k in range(K))
+    out = sum(rows[..., :, idx[:, k], :] * w[None, :, k, None] for k in range(K))
     return jnp.round(jnp.clip(out, 0.0, 255.0)).astype(jnp.uint8)
+
+
+@functools.lru_cache(maxsize=16)
+def _resample_taps(in_size: int, out_size: int):
+    """The 1-D antialiased bilinear resampling of ``jax.image.resize`` (in_size -> out_size) as sparse taps:
+    (idx int32 [out, K], w float32 [out, K]). The dense weight matrix is read off by resizing the identity
+    (the resize is linear and separable), then its K nonzeros per row are kept: the same function as the
+    dense resize (to float32 rounding) with K instead of in_size multiply-adds per output sample."""
+    with jax.ensure_compile_time_eval():  # constants, also when first called while tracing
+        dense = np.asarray(jax.image.resize(jnp.eye(in_size, dtype=jnp.float32), (out_size, in_size),
+                                            method="bilinear", antialias=True), np.float32)
+    K = max(1, int((dense != 0).sum(1).max()))
+    idx = np.argsort(dense == 0, axis=1, kind="stable")[:, :K].astype(np.int32)  # nonzero columns first
+    return idx, np.take_along_axis(dense, idx, 1)
 
 
 # ---------------------------------------------------------------------------------------------
