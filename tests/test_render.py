@@ -70,7 +70,7 @@ def _states(scene, n=N_STATES, seed=0):
 
 @functools.lru_cache(maxsize=None)
 def _render_fn(scene, camera, res):
-    rp = R.scene_render_params(scene, camera, res, res)
+    rp = R.scene_render_params(scene, camera, res, res, backend="jax")
     return rp, jax.jit(jax.vmap(R.render_state, in_axes=(None, None, 0)))
 
 
@@ -95,7 +95,7 @@ def test_ray_geometry_matches_mj_multiray(scene, camera):
     res = 64
     states = jax.tree_util.tree_map(lambda x: x[:4], _states(scene))
     p = _params(scene)
-    rp = R.scene_render_params(scene, camera, res, res)
+    rp = R.scene_render_params(scene, camera, res, res, backend="jax")
 
     @jax.jit
     def geo(states):
@@ -304,7 +304,7 @@ def test_observe_shape_and_no_recompile():
 def test_render_batch_chunked_equals_vmapped():
     scene = "d2"
     p = _params(scene)
-    rp = R.scene_render_params(scene, "front", 32, 32)
+    rp = R.scene_render_params(scene, "front", 32, 32, backend="jax")
     states = jax.tree_util.tree_map(lambda x: x[:6], _states(scene))
     d = jax.jit(jax.vmap(core.render_data, in_axes=(None, 0)))(p, states)
     cam = rp.cam_id
