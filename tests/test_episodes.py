@@ -80,7 +80,7 @@ def test_corrupted_and_mismatched_stores_fail_clearly(tmp_path, debug_stores):
     p = _copy(src, tmp_path / "v.h5")
     with h5py.File(p, "r+") as f:
         f.attrs["schema_version"] = 99
-    with pytest.raises(ValueError, match="schema_version.*expected 1, found 99"):
+    with pytest.raises(ValueError, match=f"schema_version.*expected {E.SCHEMA_VERSION}, found 99"):
         EpisodeStore(p)
     p = _copy(src, tmp_path / "g.h5")
     with h5py.File(p, "r+") as f:

@@ -17,13 +17,26 @@ Layout (schema version :data:`SCHEMA_VERSION`)::
                      segment (row into /segments or -1), qpos [nq], mocap_pos [nmocap, 3], meas_<name>
     /segments/       episode, start, stop (relative to the episode), task (bytes, "" = unsupported), instruction_id
 
-Loading is lazy (h5py datasets are read on access); a store with a different schema version, a missing group
-or mismatched lengths raises a ValueError that names the file and the field.
+Loading is lazy (h5py datasets are read on access). Opening validates (ValueErrors naming the store, the field,
+expected, found and the fix): the schema version, every group/column, row counts, every dataset's shape against
+the store's own attributes (action/pose dim vs ``dataset``, ``chunk``), finite actions/poses/qpos, segment bounds,
+an ``attrs_sha256`` digest of the root attributes, and an HDF5 fletcher32 checksum on every non-empty dataset
+(checked by HDF5 on every read; a failing read names the store and the dataset). The file is written with
+``libver="latest"`` (checksummed metadata). ``content_sha256`` (a hash of every array and attribute written) is
+the store's identity for run fingerprints.
+
+Writing (:func:`write_store`) is atomic and exclusive (:mod:`brainvla_jax.outputs`): the file is assembled in
+memory, its size checked against the free space, written under a unique temporary name beside the target,
+fsync-ed and renamed, under an advisory lock; a file at the target that is not an episode store is refused
+unless ``force``. ``dataset_statistics.json`` beside the store is merged (other datasets' entries kept).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -31,13 +44,33 @@ from typing import Iterable, Sequence
 import h5py
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: fletcher32 on every dataset, attrs_sha256, content_sha256
 CHUNK = 8
 
 _EPISODE_COLS = ("session", "trial", "start_bin", "stop_bin", "offset", "length", "split", "init_pose",
                  "item_pos", "target_pos", "goal", "instruction_id")
 _BIN_COLS = ("pose", "action", "chunk", "chunk_mask", "instruction_id", "eval_mask", "segment", "qpos", "mocap_pos")
 _SEG_COLS = ("episode", "start", "stop", "task", "instruction_id")
+_ROOT_ATTRS = ("schema_version", "dataset", "chunk", "n_units", "pose_map_scale", "pose_map_offset", "stats_json")
+ACTION_DIM = {"h1": 7, "m2": 2}
+
+
+def _attrs_digest(attrs) -> str:
+    """sha256 of the root attributes that define a store (canonical JSON; arrays as float lists)."""
+    canon = {}
+    for k in _ROOT_ATTRS:
+        v = attrs.get(k)
+        canon[k] = np.asarray(v).tolist() if isinstance(v, (np.ndarray, np.generic)) else v
+    return hashlib.sha256(json.dumps(canon, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def is_episode_store(path: str | Path) -> bool:
+    """True if ``path`` is an HDF5 file with an episode-store ``schema_version`` attribute (any version)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return "schema_version" in f.attrs and "episodes" in f
+    except (OSError, ValueError):
+        return False
 
 
 def action_chunks(actions: np.ndarray, chunk: int = CHUNK) -> tuple[np.ndarray, np.ndarray]:
@@ -84,6 +117,14 @@ class EpisodeStore:
         raise ValueError(f"episode store {self.path}: field {field!r}: expected {expected}, found {found}. "
                          "Rebuild the store with `brainvla build`.")
 
+    def _read(self, name: str, sel=()):
+        """Read dataset ``name`` (optionally a selection); checksum / decompression failures name the store."""
+        try:
+            return self._f[name][sel]
+        except OSError as e:
+            raise ValueError(f"episode store {self.path}: dataset {name!r} is corrupt ({e}); rebuild the store "
+                             "with `brainvla build`.") from e
+
     def _validate(self):
         f = self._f
         v = f.attrs.get("schema_version")
@@ -91,27 +132,91 @@ class EpisodeStore:
             self._fail("schema_version", f"attribute = {SCHEMA_VERSION}", "no attribute (not an episode store?)")
         if int(v) != SCHEMA_VERSION:
             self._fail("schema_version", SCHEMA_VERSION, int(v))
+        for a in _ROOT_ATTRS + ("attrs_sha256", "content_sha256"):
+            if a not in f.attrs:
+                self._fail(f"attribute {a}", "present", "nothing")
         for g, cols in (("episodes", _EPISODE_COLS), ("bins", _BIN_COLS), ("segments", _SEG_COLS)):
             if g not in f:
                 self._fail(g, "a group", "nothing")
             missing = [c for c in cols if c not in f[g]]
             if missing:
                 self._fail(f"{g}/{missing[0]}", "a dataset", "nothing")
+        if "sessions" not in f:
+            self._fail("sessions", "a group", "nothing")
         n_ep = f["episodes/length"].shape[0]
         for c in _EPISODE_COLS:
             if f["episodes"][c].shape[0] != n_ep:
                 self._fail(f"episodes/{c}", f"{n_ep} rows", f"{f['episodes'][c].shape[0]}")
-        n_bins = int(np.sum(f["episodes/length"][:]))
+        lens = self._read("episodes/length")
+        n_bins = int(np.sum(lens))
         for c in list(f["bins"].keys()):
             if f["bins"][c].shape[0] != n_bins:
                 self._fail(f"bins/{c}", f"{n_bins} rows (sum of episode lengths)", f"{f['bins'][c].shape[0]}")
-        offs = f["episodes/offset"][:]
-        lens = f["episodes/length"][:]
-        if n_ep and not np.array_equal(offs, np.concatenate([[0], np.cumsum(lens)[:-1]])):
-            self._fail("episodes/offset", "cumulative episode lengths", "a different layout")
-        for s in set(x.decode() for x in f["episodes/session"][:]):
+        offs = self._read("episodes/offset")
+        if n_ep and (np.any(lens < 1) or not np.array_equal(offs, np.concatenate([[0], np.cumsum(lens)[:-1]]))):
+            self._fail("episodes/offset", "cumulative episode lengths (each >= 1)", "a different layout")
+        if _attrs_digest(f.attrs) != str(f.attrs["attrs_sha256"]):
+            self._fail("root attributes", f"attrs_sha256 {str(f.attrs['attrs_sha256'])[:12]}...",
+                       "attributes changed since the store was written (dataset/chunk/n_units/pose map/stats)")
+        ds = str(f.attrs["dataset"])
+        if ds not in ACTION_DIM:
+            self._fail("attribute dataset", "'h1' or 'm2'", repr(ds))
+        d, ch = ACTION_DIM[ds], int(f.attrs["chunk"])
+        if ch < 1:
+            self._fail("attribute chunk", ">= 1", ch)
+        if int(f.attrs["n_units"]) < 1:
+            self._fail("attribute n_units", ">= 1", int(f.attrs["n_units"]))
+        for a in ("pose_map_scale", "pose_map_offset"):
+            if np.shape(f.attrs[a]) != (d,):
+                self._fail(f"attribute {a}", f"shape ({d},) for dataset {ds}", np.shape(f.attrs[a]))
+        shapes = {"bins/action": (n_bins, d), "bins/pose": (n_bins, d), "bins/chunk": (n_bins, ch, d),
+                  "bins/chunk_mask": (n_bins, ch), "episodes/init_pose": (n_ep, d), "episodes/item_pos": (n_ep, 3),
+                  "episodes/target_pos": (n_ep, 3), "episodes/goal": (n_ep, 2)}
+        for name, shp in shapes.items():
+            if f[name].shape != shp:
+                self._fail(name, f"shape {shp} (dataset {ds}: {d}-dim actions, chunk {ch})", f[name].shape)
+        for name in ("bins/mocap_pos",):
+            if f[name].ndim != 3 or f[name].shape[2] != 3:
+                self._fail(name, "shape (bins, n_mocap, 3)", f[name].shape)
+        try:
+            json.loads(str(f.attrs["stats_json"]))
+        except ValueError as e:
+            self._fail("attribute stats_json", "JSON normalisation statistics", f"unparsable ({e})")
+
+        def unchecked(name, obj):
+            if isinstance(obj, h5py.Dataset) and obj.size and not obj.fletcher32:
+                self._fail(name, "a fletcher32 checksum (every dataset of a schema-2 store has one)", "none")
+
+        f.visititems(unchecked)
+        for name in ("bins/action", "bins/pose", "bins/qpos", "episodes/init_pose"):
+            x = self._read(name)
+            if not np.all(np.isfinite(x)):
+                bad = np.argwhere(~np.isfinite(x))[0].tolist()
+                self._fail(name, "finite values", f"{x[tuple(bad)]} at index {bad}")
+        n_seg = f["segments/episode"].shape[0]
+        for c in _SEG_COLS:
+            if f["segments"][c].shape[0] != n_seg:
+                self._fail(f"segments/{c}", f"{n_seg} rows", f["segments"][c].shape[0])
+        if n_seg:
+            se, ss, st = (self._read(f"segments/{c}") for c in ("episode", "start", "stop"))
+            if np.any((se < 0) | (se >= n_ep)):
+                self._fail("segments/episode", f"episode indices in [0, {n_ep})", f"{se.min()}..{se.max()}")
+            if np.any((ss < 0) | (st <= ss) | (st > lens[se])):
+                self._fail("segments/start, stop", "0 <= start < stop <= episode length", "a segment outside")
+        seg = self._read("bins/segment") if n_bins else np.zeros(0)
+        if n_bins and (seg.min() < -1 or seg.max() >= n_seg):
+            self._fail("bins/segment", f"-1 or a row of /segments (< {n_seg})", f"{seg.min()}..{seg.max()}")
+        for s in set(x.decode() for x in self._read("episodes/session")):
             if s not in f["sessions"]:
                 self._fail(f"sessions/{s}", "a group for every session named in episodes/session", "nothing")
+        for s in f["sessions"]:
+            g = f["sessions"][s]
+            for c in ("spike_times", "spike_units", "bin_end"):
+                if c not in g:
+                    self._fail(f"sessions/{s}/{c}", "a dataset", "nothing")
+            if g["spike_times"].shape != g["spike_units"].shape:
+                self._fail(f"sessions/{s}/spike_units", f"shape {g['spike_times'].shape} (as spike_times)",
+                           g["spike_units"].shape)
 
     # -- metadata ----------------------------------------------------------------------------------------------
     def __enter__(self):
@@ -149,8 +254,13 @@ class EpisodeStore:
     def __len__(self) -> int:
         return int(self._f["episodes/length"].shape[0])
 
+    @property
+    def content_id(self) -> str:
+        """sha256 of everything written (arrays + attributes): the store's identity in run fingerprints."""
+        return str(self._f.attrs["content_sha256"])
+
     def column(self, group: str, name: str) -> np.ndarray:
-        return self._f[group][name][:]
+        return self._read(f"{group}/{name}")
 
     @property
     def sessions(self) -> list[str]:
@@ -160,31 +270,38 @@ class EpisodeStore:
         """Episode indices, optionally restricted to a split ("train"/"val"/"test") or a session."""
         keep = np.ones(len(self), bool)
         if split is not None:
-            keep &= np.array([s.decode() == split for s in self._f["episodes/split"][:]])
+            keep &= np.array([s.decode() == split for s in self._read("episodes/split")], bool)
         if session is not None:
-            keep &= np.array([s.decode() == session for s in self._f["episodes/session"][:]])
+            keep &= np.array([s.decode() == session for s in self._read("episodes/session")], bool)
         return np.nonzero(keep)[0]
 
     def episode(self, k: int) -> dict:
         """All arrays of episode ``k`` (read on demand)."""
         if not 0 <= k < len(self):
             raise ValueError(f"episode index {k} out of range: the store {self.path} has {len(self)} episodes")
-        e = {c: self._f["episodes"][c][k] for c in _EPISODE_COLS}
+        e = {c: self._read(f"episodes/{c}", k) for c in _EPISODE_COLS}
         e["session"] = e["session"].decode()
         e["split"] = e["split"].decode()
         o, n = int(e["offset"]), int(e["length"])
         for c in self._f["bins"].keys():
-            e[c if c not in e else f"bin_{c}"] = self._f["bins"][c][o:o + n]
-        seg_ep = self._f["segments/episode"][:]
+            e[c if c not in e else f"bin_{c}"] = self._read(f"bins/{c}", slice(o, o + n))
+        seg_ep = self._read("segments/episode")
         rows = np.nonzero(seg_ep == k)[0]
-        e["segments"] = [dict(start=int(self._f["segments/start"][r]), stop=int(self._f["segments/stop"][r]),
-                              task=self._f["segments/task"][r].decode() or None,
-                              instruction_id=int(self._f["segments/instruction_id"][r])) for r in rows]
+        e["segments"] = [dict(start=int(self._read("segments/start", r)), stop=int(self._read("segments/stop", r)),
+                              task=self._read("segments/task", r).decode() or None,
+                              instruction_id=int(self._read("segments/instruction_id", r))) for r in rows]
         return e
 
     def session_spikes(self, session: str) -> SessionSpikes:
-        g = self._f["sessions"][session]
-        return SessionSpikes(session, g["spike_times"][:], g["spike_units"][:], g["bin_end"][:])
+        if session not in self._f["sessions"]:
+            raise ValueError(f"episode store {self.path} has no session {session!r}; sessions: {', '.join(self.sessions)}")
+        p = f"sessions/{session}"
+        sp = SessionSpikes(session, self._read(f"{p}/spike_times"), self._read(f"{p}/spike_units"),
+                           self._read(f"{p}/bin_end"))
+        if len(sp.spike_units) and (sp.spike_units.min() < 0 or sp.spike_units.max() >= self.n_units):
+            self._fail(f"{p}/spike_units", f"unit ids in [0, {self.n_units})",
+                       f"{sp.spike_units.min()}..{sp.spike_units.max()}")
+        return sp
 
     def session_attrs(self, session: str) -> dict:
         return dict(self._f["sessions"][session].attrs)
@@ -196,7 +313,7 @@ class EpisodeStore:
         uniq, inv = np.unique(rows[order], return_inverse=True)
         out = {}
         for nm in names:
-            data = self._f["bins"][nm][uniq] if len(uniq) else self._f["bins"][nm][:0]
+            data = self._read(f"bins/{nm}", uniq if len(uniq) else slice(0, 0))
             tmp = data[inv]
             res = np.empty_like(tmp)
             res[order] = tmp
@@ -207,49 +324,104 @@ class EpisodeStore:
         """Global bin rows usable as training samples: inside an episode of ``split``, with an instruction
         (a supported task segment / a D2 trial) and eval_mask True."""
         eps = self.episode_ids(split)
-        offs = self._f["episodes/offset"][:][eps]
-        lens = self._f["episodes/length"][:][eps]
+        offs = self._read("episodes/offset")[eps]
+        lens = self._read("episodes/length")[eps]
         rows = np.concatenate([np.arange(o, o + n) for o, n in zip(offs, lens)]) if len(eps) else np.zeros(0, int)
-        ins = self._f["bins/instruction_id"][:]
-        ev = self._f["bins/eval_mask"][:]
+        ins = self._read("bins/instruction_id")
+        ev = self._read("bins/eval_mask")
         return rows[(ins[rows] >= 0) & ev[rows]]
 
     def row_episode(self, rows: np.ndarray) -> np.ndarray:
         """Episode index of each global bin row."""
-        offs = self._f["episodes/offset"][:]
+        offs = self._read("episodes/offset")
         return np.searchsorted(offs, np.asarray(rows), side="right") - 1
 
 
 # ------------------------------------------------------------------------------------------------------------
 # Writing
 
+class _Writer:
+    """Datasets with fletcher32 checksums (chunked; empty ones get a resizable 1-row chunk) and a running
+    sha256 of everything written (the store's ``content_sha256``)."""
+
+    COMP = dict(compression="gzip", compression_opts=4, shuffle=True)
+
+    def __init__(self):
+        self.h = hashlib.sha256()
+
+    def __call__(self, group, name, data, compress=False):
+        data = np.asarray(data)
+        kw = dict(fletcher32=True, **(self.COMP if compress and data.size else {}))
+        if data.size:
+            kw["chunks"] = True
+        else:
+            kw.update(chunks=(1,) + data.shape[1:] if data.ndim else None, maxshape=(None,) + data.shape[1:])
+        group.create_dataset(name, data=data, **kw)
+        self.h.update(f"{group.name}/{name}:{data.dtype.str}:{data.shape}".encode())
+        self.h.update(np.ascontiguousarray(data).tobytes())
+
+
+def check_output_path(path: str | Path, force: bool = False) -> Path:
+    """Refuse to replace something at ``path`` that is not an episode store (unless ``force``)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"--out {path} is a directory; give the episode store file to write, e.g. {path}/episodes.h5")
+    if path.exists() and not force and not is_episode_store(path):
+        raise ValueError(f"--out {path} exists and is not an episode store; refusing to replace it. Pick another "
+                         "path, or pass --force to replace it.")
+    return path
+
+
 def write_store(path: str | Path, *, dataset: str, n_units: int, stats: dict, pose_map: tuple[np.ndarray, np.ndarray],
-                sessions: Sequence[dict], episodes: Sequence[dict], chunk: int = CHUNK) -> Path:
-    """Write a store atomically (to ``path.tmp`` then rename).
+                sessions: Sequence[dict], episodes: Sequence[dict], chunk: int = CHUNK, force: bool = False) -> Path:
+    """Write a store atomically and exclusively (see the module docstring).
 
     sessions: dicts with session_id, path, split, day, spike_times, spike_units, bin_end.
     episodes: dicts with session, trial, start_bin, stop_bin, split, init_pose [D], item_pos [3], target_pos [3],
       goal [2], instruction_id, and per-bin arrays pose [n,D], action [n,D], instruction_id_bins [n],
       eval_mask [n], qpos [n,nq], mocap_pos [n,nm,3], meas {name: [n]}, segments list of dicts
       (start, stop, task or None, instruction_id).
+    A file at ``path`` that is not an episode store is refused unless ``force``; the previous store stays intact
+    on any failure (disk full, read-only, killed).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    from brainvla_jax import outputs
+
+    path = check_output_path(path, force)
+    with outputs.exclusive(path, "episode store"):
+        outputs.remove_temporaries(path.parent, path.name)
+        image = _store_image(dataset=dataset, n_units=n_units, stats=stats, pose_map=pose_map, sessions=sessions,
+                             episodes=episodes, chunk=chunk)
+        try:
+            free = shutil.disk_usage(path.parent).free
+        except OSError:
+            free = None
+        if free is not None and free < len(image):
+            raise ValueError(f"could not write {path}: the store needs {len(image) / 1e6:.1f} MB but only "
+                             f"{free / 1e6:.1f} MB are free on that device; free some space or pick another --out. "
+                             "Any earlier store there is left intact.")
+        outputs.write_bytes(path, image, "episode store", lock=False)
+    return path
+
+
+def _store_image(*, dataset, n_units, stats, pose_map, sessions, episodes, chunk) -> bytes:
+    """The HDF5 file image of a store, assembled in memory (so an I/O error of the real write is a Python
+    OSError, never a crash inside HDF5)."""
     lengths = np.array([len(e["action"]) for e in episodes], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if len(episodes) else np.zeros(0, np.int64)
-    comp = dict(compression="gzip", compression_opts=4, shuffle=True)
-    with h5py.File(tmp, "w") as f:
-        f.attrs.update(schema_version=SCHEMA_VERSION, dataset=dataset, chunk=chunk, n_units=n_units,
-                       pose_map_scale=np.asarray(pose_map[0], np.float64),
-                       pose_map_offset=np.asarray(pose_map[1], np.float64), stats_json=json.dumps(stats))
+    w = _Writer()
+    f = h5py.File(f"mem-{os.getpid()}-{id(w)}.h5", "w", driver="core", backing_store=False, libver="latest")
+    try:
+        attrs = dict(schema_version=SCHEMA_VERSION, dataset=dataset, chunk=chunk, n_units=n_units,
+                     pose_map_scale=np.asarray(pose_map[0], np.float64),
+                     pose_map_offset=np.asarray(pose_map[1], np.float64), stats_json=json.dumps(stats))
+        f.attrs.update(attrs)
         gs = f.create_group("sessions")
         for s in sessions:
             g = gs.create_group(s["session_id"])
             g.attrs.update(path=str(s["path"]), split=s["split"], day=s["day"])
-            g.create_dataset("spike_times", data=np.asarray(s["spike_times"], np.float64), **comp)
-            g.create_dataset("spike_units", data=np.asarray(s["spike_units"], np.int32), **comp)
-            g.create_dataset("bin_end", data=np.asarray(s["bin_end"], np.float64), **comp)
+            w(g, "spike_times", np.asarray(s["spike_times"], np.float64), compress=True)
+            w(g, "spike_units", np.asarray(s["spike_units"], np.int32), compress=True)
+            w(g, "bin_end", np.asarray(s["bin_end"], np.float64), compress=True)
         ge = f.create_group("episodes")
         cols = {
             "session": np.array([e["session"].encode() for e in episodes], dtype="S64"),
@@ -265,7 +437,7 @@ def write_store(path: str | Path, *, dataset: str, n_units: int, stats: dict, po
             "instruction_id": np.array([e["instruction_id"] for e in episodes], np.int32),
         }
         for k, v in cols.items():
-            ge.create_dataset(k, data=v)
+            w(ge, k, v)
         gb = f.create_group("bins")
         cat = lambda key, dt: np.concatenate([np.asarray(e[key], dt) for e in episodes]) if episodes else np.zeros(0, dt)
         ch = [action_chunks(np.asarray(e["action"], np.float32), chunk) for e in episodes]
@@ -288,16 +460,22 @@ def write_store(path: str | Path, *, dataset: str, n_units: int, stats: dict, po
         for name in (episodes[0]["meas"] if episodes else {}):
             bins[f"meas_{name}"] = np.concatenate([np.asarray(e["meas"][name], np.float32) for e in episodes])
         for k, v in bins.items():
-            gb.create_dataset(k, data=v, chunks=True if len(v) else None, **(comp if len(v) else {}))
+            w(gb, k, v, compress=True)
         gseg = f.create_group("segments")
         seg_arr = list(zip(*seg_rows)) if seg_rows else [[], [], [], [], []]
-        gseg.create_dataset("episode", data=np.array(seg_arr[0], np.int32))
-        gseg.create_dataset("start", data=np.array(seg_arr[1], np.int32))
-        gseg.create_dataset("stop", data=np.array(seg_arr[2], np.int32))
-        gseg.create_dataset("task", data=np.array(seg_arr[3], dtype="S16"))
-        gseg.create_dataset("instruction_id", data=np.array(seg_arr[4], np.int32))
-    tmp.replace(path)
-    return path
+        w(gseg, "episode", np.array(seg_arr[0], np.int32))
+        w(gseg, "start", np.array(seg_arr[1], np.int32))
+        w(gseg, "stop", np.array(seg_arr[2], np.int32))
+        w(gseg, "task", np.array(seg_arr[3], dtype="S16"))
+        w(gseg, "instruction_id", np.array(seg_arr[4], np.int32))
+        digest = _attrs_digest(f.attrs)
+        w.h.update(digest.encode())
+        f.attrs["attrs_sha256"] = digest
+        f.attrs["content_sha256"] = w.h.hexdigest()
+        f.flush()
+        return f.id.get_file_image()
+    finally:
+        f.close()
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -354,7 +532,7 @@ def _segment_end(segs, task):
 
 
 def build_from_recordings(recordings_by_split: dict[str, list], out: str | Path, *, dataset: str,
-                          progress: bool = True, snap_tol: float = 0.03) -> Path:
+                          progress: bool = True, snap_tol: float = 0.03, force: bool = False) -> Path:
     """Replay every trial of every recording and write the episode store + ``dataset_statistics.json``.
 
     recordings_by_split: {"train": [Recording...], "val": [...], "test": [...]}. The D1 pose map (recorded
@@ -366,7 +544,21 @@ def build_from_recordings(recordings_by_split: dict[str, list], out: str | Path,
     of the Grasp segment (end of Reach if the trial has no Grasp), the target where the GT item is at the
     end of Carry (else Release; else the item position). D2 episodes are trials with x0 = the recorded
     position at the trial's first bin and goal = ``tgt_loc``.
+
+    ``out`` is locked for the whole build (a concurrent build of the same store fails at once), a file there
+    that is not an episode store is refused unless ``force``, and the ``brainvla_<dataset>`` entry of the
+    sibling ``dataset_statistics.json`` is merged into it (other datasets' entries are kept).
     """
+    from brainvla_jax import outputs
+
+    out = check_output_path(out, force)
+    with outputs.exclusive(out, "episode store"):
+        return _build_locked(recordings_by_split, out, dataset=dataset, progress=progress, snap_tol=snap_tol,
+                             force=force)
+
+
+def _build_locked(recordings_by_split, out: Path, *, dataset, progress, snap_tol, force) -> Path:
+    from brainvla_jax import outputs
     from brainvla_jax.data import instructions as instr
     from brainvla_jax.data import normalize
     from brainvla_jax.envs import d1_hand, d2_fingers
@@ -453,8 +645,15 @@ def build_from_recordings(recordings_by_split: dict[str, list], out: str | Path,
                          "finite kinematics)")
     stats = normalize.compute_statistics(np.concatenate([e["action"] for e in tr]),
                                          np.concatenate([e["pose"] for e in tr]), num_trajectories=len(tr))
-    out = Path(out)
-    write_store(out, dataset=dataset, n_units=n_units, stats=stats, pose_map=(scale, offset),
-                sessions=sessions, episodes=episodes)
-    normalize.save_statistics(out.with_name("dataset_statistics.json"), {f"brainvla_{dataset}": stats})
+    name = f"brainvla_{dataset}"
+    normalize.validate_statistics(stats, name=name)
+    stats_path = out.with_name("dataset_statistics.json")
+    entry = json.loads(json.dumps(stats, default=lambda o: np.asarray(o).tolist()))
+    # check the sidecar before writing the store, so a foreign file there fails before anything changes
+    with outputs.exclusive(stats_path, "dataset statistics"):
+        if stats_path.exists():
+            outputs.merge_json(stats_path, {}, "dataset statistics", force=force)
+        write_store(out, dataset=dataset, n_units=n_units, stats=stats, pose_map=(scale, offset),
+                    sessions=sessions, episodes=episodes, force=force)
+        outputs.merge_json(stats_path, {name: entry}, "dataset statistics", force=force)
     return out

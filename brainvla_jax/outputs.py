@@ -1,0 +1,226 @@
+"""Atomic, exclusive outputs: every file the CLI writes goes through :func:`atomic_write`.
+
+- A unique temporary name in the target's own directory (``.<name>.<pid>.<random>.tmp``), flushed and
+  ``fsync``-ed, then ``os.replace``-d over the target (and the directory fsync-ed): a reader sees the old file
+  or the new one, never half of one; a process killed mid-write leaves the old output intact.
+- An advisory lock (``fcntl.flock`` on ``.<name>.lock`` beside the target): a second writer of the same output
+  fails at once with a clear message instead of racing (the issue's two concurrent ``build``\\ s).
+- Disk-full / read-only / permission failures become a ``ValueError`` naming the file; the temporary is
+  removed and the previous output is left as it was.
+- :func:`merge_json` updates a JSON sidecar (``dataset_statistics.json``) under the same lock, keeping the
+  entries of other writers.
+
+>>> import tempfile, pathlib
+>>> p = pathlib.Path(tempfile.mkdtemp()) / "a.txt"
+>>> write_text(p, "hello"); p.read_text()
+'hello'
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import json
+import os
+import secrets
+from pathlib import Path
+from typing import Iterator, Mapping
+
+#: Locks held by this process (path -> fd), so nested writers of one output (build -> write_store) share it.
+_HELD: dict[str, int] = {}
+
+_OS_HINTS = {
+    errno.ENOSPC: "no space left on the device; free some space or pick another output folder",
+    errno.EDQUOT: "disk quota exceeded; free some space or pick another output folder",
+    errno.EROFS: "the file system is read-only; pick a writable output folder",
+    errno.EACCES: "permission denied; pick a writable output folder",
+    errno.EPERM: "permission denied; pick a writable output folder",
+}
+
+
+def os_error_message(path: str | os.PathLike, e: OSError, what: str = "write") -> str:
+    """One line for an OSError while writing ``path``: what failed, why, and the fix."""
+    hint = _OS_HINTS.get(e.errno, e.strerror or str(e))
+    return f"could not {what} {path}: {hint} ({e.strerror or e}). Any earlier version of it is left intact."
+
+
+def _lock_path(path: Path) -> Path:
+    return path.parent / f".{path.name}.lock"
+
+
+@contextlib.contextmanager
+def exclusive(path: str | os.PathLike, what: str = "output") -> Iterator[None]:
+    """Hold the advisory write lock of ``path`` (non-blocking): a second holder fails at once.
+
+    Re-entrant within one process. The lock file is removed on release (re-checked by inode on acquire,
+    so a racing remover cannot hand two processes the lock).
+    """
+    path = Path(os.path.abspath(os.fspath(path)))
+    key = str(path)
+    if key in _HELD:
+        yield
+        return
+    lp = _lock_path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(os_error_message(path.parent, e, "create the folder")) from e
+    while True:
+        try:
+            fd = os.open(lp, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise ValueError(os_error_message(lp, e, "create the lock file")) from e
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise ValueError(f"another process is writing the {what} {path} (lock {lp} is held); wait for it "
+                             "to finish or pick another output path.") from None
+        try:  # the file we locked must still be the one at lp (a releasing holder may have unlinked it)
+            same = os.stat(lp).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    _HELD[key] = fd
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+    except OSError:
+        pass  # the pid is informative only
+    try:
+        yield
+    finally:
+        _HELD.pop(key, None)
+        with contextlib.suppress(OSError):
+            os.unlink(lp)
+        os.close(fd)
+
+
+def _fsync_dir(d: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def temp_name(path: Path) -> Path:
+    """A unique temporary path in ``path``'s directory (same file system, so the rename is atomic)."""
+    return path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+
+
+def is_temp_name(name: str) -> bool:
+    return name.startswith(".") and name.endswith(".tmp")
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, what: str = "output", lock: bool = True) -> Iterator[Path]:
+    """Yield a temporary path to write; on success it is fsync-ed and renamed over ``path``.
+
+    On any exception the temporary is removed and ``path`` is untouched; OSErrors (disk full, read-only,
+    permissions) are re-raised as a ValueError naming ``path`` with the fix.
+    """
+    path = Path(path)
+    ctx = exclusive(path, what) if lock else contextlib.nullcontext()
+    with ctx:
+        tmp = temp_name(path)
+        try:
+            yield tmp
+            if tmp.is_file():
+                fd = os.open(tmp, os.O_RDONLY)
+                try:
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+            os.replace(tmp, path)
+            _fsync_dir(path.parent)
+        except OSError as e:
+            _remove(tmp)
+            raise ValueError(os_error_message(path, e)) from e
+        except BaseException:
+            _remove(tmp)
+            raise
+
+
+def _remove(p: Path) -> None:
+    import shutil
+
+    with contextlib.suppress(OSError):
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+def write_bytes(path: str | os.PathLike, data: bytes, what: str = "output", lock: bool = True) -> Path:
+    with atomic_write(path, what, lock) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+    return Path(path)
+
+
+def write_text(path: str | os.PathLike, text: str, what: str = "output", lock: bool = True) -> Path:
+    return write_bytes(path, text.encode(), what, lock)
+
+
+def write_json(path: str | os.PathLike, obj, what: str = "output", lock: bool = True, indent: int | None = 1) -> Path:
+    return write_text(path, json.dumps(obj, indent=indent), what, lock)
+
+
+def merge_json(path: str | os.PathLike, entries: Mapping, what: str = "sidecar", force: bool = False) -> dict:
+    """Add/replace the top-level ``entries`` of the JSON object at ``path``, keeping every other entry.
+
+    A file that is not a JSON object is not ours: refused (ValueError) unless ``force`` (then replaced).
+    Returns the merged dict.
+    """
+    path = Path(path)
+    with exclusive(path, what):
+        cur: dict = {}
+        if path.exists():
+            try:
+                cur = json.loads(path.read_text())
+            except (ValueError, UnicodeDecodeError) as e:
+                if not force:
+                    raise ValueError(f"{path} exists but is not valid JSON ({e}); it would be replaced by the {what}. "
+                                     "Move it away, or pass --force to replace it.") from None
+                cur = {}
+            if not isinstance(cur, dict):
+                if not force:
+                    raise ValueError(f"{path} exists but holds a JSON {type(cur).__name__}, expected an object "
+                                     f"{{name: entry}}; move it away or pass --force to replace it.")
+                cur = {}
+        cur.update(entries)
+        write_json(path, cur, what, lock=False, indent=2)
+    return cur
+
+
+def remove_temporaries(directory: str | os.PathLike, name: str) -> list[Path]:
+    """Delete leftover temporaries of ``name`` in ``directory`` whose writer process is gone."""
+    out = []
+    d = Path(directory)
+    if not d.is_dir():
+        return out
+    for p in d.glob(f".{name}.*.tmp"):
+        parts = p.name[len(name) + 2:].split(".")
+        try:
+            pid = int(parts[0])
+        except (ValueError, IndexError):
+            continue
+        if pid != os.getpid() and not _alive(pid):
+            _remove(p)
+            out.append(p)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
