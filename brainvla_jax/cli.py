@@ -3,18 +3,95 @@
 Heavy imports happen inside the commands so `brainvla --help` is instant. Commands that need the torch policy
 (train-policy, train-encoder --objective action|both, rollout with the VLA) import `vla_bridge` lazily; the
 JAX core modules never import torch.
+
+Expected user errors (a ``ValueError``: bad path, bad value, a store of another dataset, a run directory of
+another run...) print one ``Error: ...`` line to stderr and exit with status 2; ``brainvla --debug <command>``
+(or ``BRAINVLA_DEBUG=1``) shows the traceback instead. Anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
+import enum
 import os
 from pathlib import Path
 from typing import Optional
 
 import typer
+from typer.core import TyperGroup
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+from brainvla_jax.config import PIPELINE_PRESETS
+
+#: Exit status of an expected user error (as click's usage errors).
+USER_ERROR = 2
+
+
+class _Group(TyperGroup):
+    """Turns the ValueErrors of a command into one clean line and exit status 2 (tracebacks with --debug)."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except ValueError as e:
+            if ctx.meta.get("brainvla_debug") or os.environ.get("BRAINVLA_DEBUG") == "1":
+                raise
+            typer.echo(f"Error: {e}", err=True)
+            typer.echo("(run `brainvla --debug ...` for the traceback)", err=True)
+            ctx.exit(USER_ERROR)
+
+
+app = typer.Typer(cls=_Group, add_completion=False, no_args_is_help=True,
                   help="BrainVLA-JAX: brain-conditioned VLA policies, evaluated by batched causal rollouts.")
+
+
+@app.callback()
+def _root(ctx: typer.Context, debug: bool = typer.Option(False, "--debug", help="show tracebacks of errors")):
+    ctx.meta["brainvla_debug"] = debug
+
+
+class Dataset(str, enum.Enum):
+    h1 = "h1"
+    m2 = "m2"
+
+
+class SynthDataset(str, enum.Enum):
+    h1 = "h1"
+    m2 = "m2"
+    both = "both"
+
+
+class Split(str, enum.Enum):
+    train = "train"
+    val = "val"
+    test = "test"
+
+
+class Objective(str, enum.Enum):
+    align = "align"
+    action = "action"
+    both = "both"
+    poyo = "poyo"
+
+
+#: The rollout modality variants (brainvla_jax.policy.MODALITIES, plus "all"); listed here so --help needs no jax.
+Modality = enum.Enum("Modality", {m.replace("+", "_"): m for m in (
+    "full", "neural+vision", "neural+proprio", "vision+proprio", "neural", "vision", "proprio", "all")}, type=str)
+
+_PRESETS = " | ".join(PIPELINE_PRESETS)
+
+
+def _val(x):
+    return x.value if isinstance(x, enum.Enum) else x
+
+
+def _check_store(cfg, store: Path) -> None:
+    """The store opens and validates, and holds the preset's dataset."""
+    from brainvla_jax.data.episodes import EpisodeStore
+
+    with EpisodeStore(store) as s:
+        if s.dataset != cfg.dataset:
+            other = [p for p in PIPELINE_PRESETS if p.endswith("d2" if s.dataset == "m2" else "d1")]
+            raise ValueError(f"--preset {cfg.name} is for dataset {cfg.dataset}, but the store {store} holds "
+                             f"{s.dataset}; use a {s.dataset} preset ({', '.join(other)}) or a {cfg.dataset} store.")
 
 
 def _pipeline(preset: str):
@@ -29,11 +106,12 @@ def _pipeline(preset: str):
 @app.command()
 def synth(preset: str = typer.Option("tiny", help="simulator preset: debug | tiny | full"),
           out: Path = typer.Option(Path("runs/data"), help="root folder of the DANDI-shaped tree"),
-          dataset: str = typer.Option("both", help="h1 | m2 | both"),
-          seed: int = typer.Option(0, help="simulator seed (deterministic)")):
+          dataset: SynthDataset = typer.Option("both"),
+          seed: int = typer.Option(0, min=0, help="simulator seed (deterministic)")):
     """Write synthetic FALCON-format NWB files (H1 and/or M2) from the spiking-population simulator."""
     from brainvla_jax.data import synthetic
 
+    dataset = _val(dataset)
     ds = ("h1", "m2") if dataset == "both" else (dataset,)
     try:
         written = synthetic.write_synthetic(out, preset=preset, datasets=ds, seed=seed, progress=True)
@@ -45,14 +123,17 @@ def synth(preset: str = typer.Option("tiny", help="simulator preset: debug | tin
 
 @app.command()
 def build(data: Path = typer.Option(..., help="FALCON root (DANDI download folder or `brainvla synth` output)"),
-          dataset: str = typer.Option(..., help="h1 (D1) | m2 (D2)"),
+          dataset: Dataset = typer.Option(..., help="h1 (D1) or m2 (D2)"),
           out: Path = typer.Option(..., help="episode store file to write (.h5)"),
           export_frames: Optional[Path] = typer.Option(None, help="also write rendered frames (PNG per episode) here"),
-          max_frames: int = typer.Option(64, help="frames per episode to export with --export-frames")):
+          max_frames: int = typer.Option(64, min=1, help="frames per episode to export with --export-frames"),
+          force: bool = typer.Option(False, help="replace a file at --out that is not an episode store")):
     """Replay recordings in MuJoCo MJX and write the VLA-compatible episode store (+ dataset_statistics.json)."""
     from brainvla_jax import pipeline
 
-    path = pipeline.build_store(data, dataset, out, progress=True)
+    if not data.is_dir():
+        raise ValueError(f"--data {data} is not a folder; give the FALCON root (a DANDI download or `brainvla synth` output)")
+    path = pipeline.build_store(data, _val(dataset), out, progress=True, force=force)
     typer.echo(f"wrote {path}")
     if export_frames is not None:
         n = pipeline.export_frames(path, export_frames, max_frames=max_frames)
@@ -62,7 +143,7 @@ def build(data: Path = typer.Option(..., help="FALCON root (DANDI download folde
 @app.command()
 def render(store: Path = typer.Option(..., help="episode store (.h5)"),
            session: Optional[str] = typer.Option(None, help="session id (default: first session)"),
-           episode: int = typer.Option(0, help="episode index within the session"),
+           episode: int = typer.Option(0, min=0, help="episode index within the session"),
            out: Path = typer.Option(Path("replay.gif"), help=".mp4 or .gif video, plus a strip .png beside it"),
            camera: str = typer.Option("front")):
     """Render the ground-truth replay of one episode to a video and a frame strip."""
@@ -76,35 +157,41 @@ def render(store: Path = typer.Option(..., help="episode store (.h5)"),
 @app.command("train-policy")
 def train_policy(store: Path = typer.Option(..., help="episode store (.h5)"),
                  out: Path = typer.Option(..., help="policy checkpoint directory (OpenVLA-OFT layout)"),
-                 preset: str = typer.Option("tiny-d1", help="pipeline preset (debug, tiny-d1, tiny-d2, paper-d1, paper-d2)"),
+                 preset: str = typer.Option("tiny-d1", help=f"pipeline preset: {_PRESETS}"),
                  base: Optional[Path] = typer.Option(None, help="local OpenVLA HF checkpoint dir (paper presets)"),
-                 steps: Optional[int] = typer.Option(None, help="override the preset's stage B steps"),
+                 steps: Optional[int] = typer.Option(None, min=1, help="override the preset's stage B steps"),
                  lora: bool = typer.Option(True, help="--no-lora: frozen backbone + task heads (oracle table row 1)"),
-                 resume: bool = typer.Option(False, help="continue from the latest checkpoint in --out")):
+                 resume: bool = typer.Option(False, help="continue from the newest valid checkpoint of this run in --out"),
+                 force: bool = typer.Option(False, help="discard the outputs of an earlier run in --out")):
     """Stage B: LoRA-adapt the OpenVLA-OFT policy on rendered frames + language instructions."""
     from brainvla_jax import pipeline
 
     cfg = _pipeline(preset)
-    pipeline.train_policy(cfg, store, out, base=base, steps=steps, lora=lora, resume=resume)
+    _check_store(cfg, store)
+    pipeline.train_policy(cfg, store, out, base=base, steps=steps, lora=lora, resume=resume, force=force)
 
 
 @app.command("train-encoder")
 def train_encoder(store: Optional[Path] = typer.Option(None, help="episode store (.h5) (stage C)"),
                   out: Path = typer.Option(..., help="encoder run directory (orbax checkpoints, logs)"),
-                  preset: str = typer.Option("tiny-d1", help="pipeline preset"),
+                  preset: str = typer.Option("tiny-d1", help=f"pipeline preset: {_PRESETS}"),
                   policy: Optional[Path] = typer.Option(None, help="stage B policy dir (objective action|both)"),
-                  objective: str = typer.Option("both", help="align | action | both | poyo"),
+                  objective: Objective = typer.Option("both"),
                   data: Optional[Path] = typer.Option(None, help="FALCON root (objective poyo: trains on Recordings)"),
-                  steps: Optional[int] = typer.Option(None, help="override the preset's stage C steps"),
-                  resume: bool = typer.Option(False, help="continue from the latest checkpoint in --out")):
+                  steps: Optional[int] = typer.Option(None, min=1, help="override the preset's stage C steps"),
+                  resume: bool = typer.Option(False, help="continue from the newest valid checkpoint of this run in --out"),
+                  force: bool = typer.Option(False, help="discard the outputs of an earlier run in --out")):
     """Stage C (align/action/both) or the POYO baseline (objective poyo): train the spike encoder."""
     from brainvla_jax import pipeline
 
     cfg = _pipeline(preset)
-    if objective not in ("align", "action", "both", "poyo"):
-        raise typer.BadParameter(f"objective must be align | action | both | poyo, got {objective!r}")
+    objective = _val(objective)
+    if store is not None:
+        _check_store(cfg, store)
+    if policy is not None and not policy.is_dir():
+        raise ValueError(f"--policy {policy} is not a directory; give a stage B policy directory (`brainvla train-policy --out`)")
     res = pipeline.train_encoder(cfg, store=store, out=out, policy_dir=policy, objective=objective, data=data,
-                                 steps=steps, resume=resume)
+                                 steps=steps, resume=resume, force=force)
     if res is not None:
         typer.echo(res)
 
@@ -114,27 +201,38 @@ def rollout(store: Path = typer.Option(..., help="episode store (.h5)"),
             policy: Path = typer.Option(..., help="stage B policy dir"),
             encoder: Optional[Path] = typer.Option(None, help="stage C encoder dir (omit: oracle, language-conditioned)"),
             out: Path = typer.Option(Path("runs/rollout"), help="output folder (report, plots, videos)"),
-            preset: str = typer.Option("tiny-d1"),
-            split: str = typer.Option("test", help="train | val | test"),
-            modality: str = typer.Option("full", help="full | neural+vision | neural+proprio | vision+proprio | neural | vision | proprio | all"),
-            videos: int = typer.Option(2, help="number of episodes to save as GIF + frame strip")):
+            preset: str = typer.Option("tiny-d1", help=f"pipeline preset: {_PRESETS}"),
+            split: Split = typer.Option("test"),
+            modality: Modality = typer.Option("full"),
+            videos: int = typer.Option(2, min=0, help="number of episodes to save as GIF + frame strip")):
     """Causal closed-loop rollouts on a split; writes R²/SR tables, plots and videos."""
     from brainvla_jax import pipeline
 
     cfg = _pipeline(preset)
-    pipeline.rollout_report(cfg, store, policy, encoder, out, split=split, modality=modality, videos=videos)
+    _check_store(cfg, store)
+    for name, d in (("--policy", policy), ("--encoder", encoder)):
+        if d is not None and not d.is_dir():
+            raise ValueError(f"{name} {d} is not a directory; give the run directory written by train-"
+                             f"{'policy' if name == '--policy' else 'encoder'} --out")
+    pipeline.rollout_report(cfg, store, policy, encoder, out, split=_val(split), modality=_val(modality), videos=videos)
 
 
 @app.command()
 def baselines(store: Path = typer.Option(..., help="episode store (.h5)"),
               out: Path = typer.Option(Path("runs/baselines")),
-              preset: str = typer.Option("tiny-d1"),
+              preset: str = typer.Option("tiny-d1", help=f"pipeline preset: {_PRESETS}"),
               which: str = typer.Option("wiener,lstm,poyo", help="comma-separated: wiener, lstm, poyo")):
     """Train and evaluate the baselines (R² and open-loop replay SR on the test sessions)."""
     from brainvla_jax import pipeline
 
     cfg = _pipeline(preset)
-    rows = pipeline.run_baselines(cfg, store, out, which=[w.strip() for w in which.split(",") if w.strip()])
+    names = [w.strip() for w in which.split(",") if w.strip()]
+    unknown = [w for w in names if w not in ("wiener", "lstm", "poyo")]
+    if unknown or not names:
+        raise ValueError(f"--which: unknown baseline {unknown[0]!r}; choose from wiener, lstm, poyo" if unknown
+                         else "--which is empty; choose from wiener, lstm, poyo")
+    _check_store(cfg, store)
+    rows = pipeline.run_baselines(cfg, store, out, which=names)
     for r in rows:
         typer.echo(r)
 

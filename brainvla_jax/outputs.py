@@ -99,6 +99,17 @@ def exclusive(path: str | os.PathLike, what: str = "output") -> Iterator[None]:
         os.close(fd)
 
 
+def hold(path: str | os.PathLike, what: str = "output") -> None:
+    """Take the write lock of ``path`` for the rest of this process (released by the OS when it exits):
+    a training run holds its run directory so a second run into it fails at once."""
+    cm = exclusive(path, what)
+    cm.__enter__()
+    _KEEP.append(cm)
+
+
+_KEEP: list = []
+
+
 def _fsync_dir(d: Path) -> None:
     with contextlib.suppress(OSError):
         fd = os.open(d, os.O_RDONLY)

@@ -6,6 +6,7 @@ Stages that need the torch policy call :mod:`vla_bridge.stages` (imported inside
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -27,12 +28,15 @@ def load_split_recordings(data: str | Path, dataset: str, progress: bool = True)
     return out
 
 
-def build_store(data: str | Path, dataset: str, out: str | Path, progress: bool = True) -> Path:
-    """`brainvla build`: FALCON tree -> episode store (+ dataset_statistics.json beside it)."""
+def build_store(data: str | Path, dataset: str, out: str | Path, progress: bool = True, force: bool = False) -> Path:
+    """`brainvla build`: FALCON tree -> episode store (+ dataset_statistics.json merged beside it)."""
+    from brainvla_jax import outputs
     from brainvla_jax.data import episodes
 
-    recs = load_split_recordings(data, dataset, progress)
-    return episodes.build_from_recordings(recs, out, dataset=dataset, progress=progress)
+    out = episodes.check_output_path(out, force)
+    with outputs.exclusive(out, "episode store"):  # a concurrent build of the same store fails before reading
+        recs = load_split_recordings(data, dataset, progress)
+        return episodes.build_from_recordings(recs, out, dataset=dataset, progress=progress, force=force)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -343,20 +347,24 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
 
 
 def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=False, progress=True,
-                 fraction: float = 1.0):
+                 fraction: float = 1.0, force: bool = False):
     """`brainvla train-policy` (stage B). Tiny presets start from a randomly initialised policy of the real
     architecture; paper presets load a local OpenVLA-7B directory (``base``)."""
     from vla_bridge import stages
+    from brainvla_jax.train import rundir
     from vla_bridge.train import StageBConfig, train_stage_b
 
     store = EpisodeStore(store_path)
+    n_steps = rundir.count(steps, cfg.stage_b_steps)
     dev = stages.default_device()
     model, tok = stages.initial_policy(_vla_config(cfg, store), base, dev)
-    scfg = StageBConfig(steps=steps or cfg.stage_b_steps, batch_size=cfg.stage_b_batch, lr=cfg.stage_b_lr,
-                        lora=lora, save_every=min(cfg.ckpt_every, steps or cfg.stage_b_steps),
+    scfg = StageBConfig(steps=n_steps, batch_size=cfg.stage_b_batch, lr=cfg.stage_b_lr,
+                        lora=lora, save_every=min(cfg.ckpt_every, n_steps),
                         bf16=dev.type == "cuda", dataset_name=f"brainvla_{store.dataset}")
+    inputs = dict(preset=dataclasses.replace(cfg, stage_b_steps=0), data=rundir.store_identity(store),
+                  fraction=fraction)
     res = train_stage_b(model, tok, stage_b_batches(store, scfg.batch_size, fraction=fraction, cfg=cfg), store.stats, out, scfg,
-                        resume=resume, base_dir=base, progress=progress)
+                        resume=resume, base_dir=base, progress=progress, inputs=inputs, force=force)
     final = Path(out) / "final"
     if res["checkpoint"] is not None:
         _link_final(Path(res["checkpoint"]), final)
@@ -365,17 +373,21 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
 
 
 def _link_final(ck: Path, final: Path):
-    """Point ``final`` at the last checkpoint (a symlink; a copy of the small files where links fail)."""
+    """Point ``final`` at the last checkpoint: a *relative* symlink (the run directory can be moved), swapped
+    in atomically; a copy where links fail."""
+    import os
     import shutil
 
-    if final.is_symlink() or final.is_file():
-        final.unlink()
-    elif final.is_dir():
-        shutil.rmtree(final)
+    from brainvla_jax import outputs
+
+    tmp = outputs.temp_name(final)
     try:
-        final.symlink_to(ck.resolve(), target_is_directory=True)
+        os.symlink(os.path.relpath(ck.resolve(), final.parent.resolve()), tmp, target_is_directory=True)
     except OSError:
-        shutil.copytree(ck, final)
+        shutil.copytree(ck, tmp)
+    if final.is_dir() and not final.is_symlink():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
 
 
 def load_trained_policy(policy_dir, store: EpisodeStore, conditioning="auto"):
@@ -404,7 +416,7 @@ def _encoder_state(cfg, store: EpisodeStore, out_dim: int, lr: float, seed: int 
 
 
 def train_encoder(cfg, store=None, out=None, policy_dir=None, objective="both", data=None, steps=None,
-                  resume=False, progress=True, fraction: float = 1.0):
+                  resume=False, progress=True, fraction: float = 1.0, force: bool = False):
     """`brainvla train-encoder`. objective: align | action | both (stage C) or poyo (the baseline)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -421,17 +433,18 @@ def train_encoder(cfg, store=None, out=None, policy_dir=None, objective="both", 
     if objective in ("action", "both") and policy_dir is None:
         raise ValueError(f"objective {objective!r} needs --policy (a stage B policy directory)")
     return stage_c(cfg, store, out, policy_dir, objective=objective, steps=steps, resume=resume,
-                   progress=progress, fraction=fraction)
+                   progress=progress, fraction=fraction, force=force)
 
 
 def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None, resume=False, progress=True,
-            fraction: float = 1.0):
+            fraction: float = 1.0, force: bool = False):
     """Train the spike encoder: L = L_action + λ·L_align ("both"), L_action ("action"), or L_align ("align").
 
     The encoder forward runs in JAX under ``jax.vjp``; Z crosses to the frozen torch policy through DLPack,
     which returns dL_action/dZ; one pullback with cotangents (dL/dZ, λ) gives the combined gradient
     (``vla_bridge.train.make_stage_c_step``). Orbax checkpoints every ``cfg.ckpt_every`` steps; ``resume``
-    restores the latest and continues with the same batches (batch = f(seed, step)).
+    restores the newest valid checkpoint of this run and continues with the same batches (batch = f(seed,
+    step)); ``out`` records the run fingerprint (``train.rundir``), so another run's directory is refused.
     """
     import csv
 
@@ -439,14 +452,22 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     import jax.numpy as jnp
     from tqdm.auto import tqdm
 
+    from brainvla_jax import outputs
     from brainvla_jax.align import mean_over_latents, multi_positive_contrastive_loss
     from brainvla_jax.data import instructions as instr
     from brainvla_jax.data.samples import FrameRenderer, StoreSampler
     from brainvla_jax.train.checkpoint import Checkpointer
+    from brainvla_jax.train import rundir
     from brainvla_jax.train.loop import make_encoder_step
 
+    out = Path(out)
     store = EpisodeStore(store_path)
-    total = int(steps or cfg.stage_c_steps)
+    total = rundir.count(steps, cfg.stage_c_steps)
+    fp = rundir.fingerprint("stage_c", config=dataclasses.replace(cfg, stage_c_steps=0), objective=objective,
+                            data=rundir.store_identity(store), fraction=fraction, seed=0,
+                            policy=None if policy_dir is None else rundir.run_identity(policy_dir))
+    run = rundir.prepare_run_dir(out, fp, resume=resume, force=force, budget={"steps": total},
+                                 artifacts=("ckpt", "ckpt_best", "log.csv", "early_stopping.json", "encoder.json"))
     policy = load_trained_policy(policy_dir, store) if policy_dir is not None else None
     if policy is not None:
         out_dim = policy.cfg.hidden_size
@@ -458,10 +479,11 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     sampler = StoreSampler(store, "train", cfg.stage_c_batch, seed=1, fraction=fraction)
     frames = FrameRenderer(StoreEnv.for_store(store, cfg), crop=True)
     ck = Checkpointer(out / "ckpt", keep=3)
-    start = 0
-    if resume and ck.latest_step() is not None:
-        state, _ = ck.restore(like=state)
-        start = int(state.step)
+    start, restored = 0, None
+    if run.resume:
+        restored = ck.restore_valid(state, run_id=run.run_id)
+        if restored is not None:
+            state, start = restored[0], int(restored[0].step)
     graphdef, frozen = state.graphdef, state.frozen
 
     def enc_apply(params, b):
@@ -498,8 +520,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     except ValueError:
         pass  # no validation samples: train for the full budget
     best_ck = Checkpointer(out / "ckpt_best", keep=1)
-    meta_path = out / "early_stopping.json"
-    es = json.loads(meta_path.read_text()) if (resume and meta_path.exists()) else {"best": None, "best_step": None, "bad": 0}
+    meta_path = out / "early_stopping.json"  # a readable copy; the checkpoint's meta is what resume trusts
+    es = dict((restored[1] if restored else {}).get("es") or {"best": None, "best_step": None, "bad": 0})
 
     def validate(state):
         from flax import nnx
@@ -521,12 +543,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
         return float(np.mean(tot))
 
     log_path = out / "log.csv"
-    new = start == 0 or not log_path.exists()
-    if not new:  # drop rows past the checkpoint (they will be recomputed identically)
-        rows = [r for r in csv.reader(open(log_path))]
-        keep = [rows[0]] + [r for r in rows[1:] if int(r[0]) <= start]
-        with open(log_path, "w", newline="") as f:
-            csv.writer(f).writerows(keep)
+    # drop rows past the checkpoint (they will be recomputed identically)
+    new = start == 0 or not rundir.truncate_csv(log_path, start)
     logf = open(log_path, "w" if new else "a", newline="")
     w = csv.writer(logf)
     if new:
@@ -558,14 +576,15 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
             bar.set_postfix(loss=f"{m['loss']:.4f}", **({} if vl is None else {"val": f"{vl:.4f}"}))
             if last:
                 logf.flush()
-                ck.save(step + 1, state, {"objective": objective})
                 if vl is not None:
                     if es["best"] is None or vl < es["best"]:
                         es.update(best=vl, best_step=step + 1, bad=0)
-                        best_ck.save(step + 1, state, {"val_loss": vl})
+                        best_ck.save(step + 1, state, {"val_loss": vl, "run_id": run.run_id})
                     else:
                         es["bad"] += 1
-                    meta_path.write_text(json.dumps(es))
+                ck.save(step + 1, state, {"objective": objective, "run_id": run.run_id, "es": es})
+                if vl is not None:
+                    outputs.write_json(meta_path, es, "early-stopping state", lock=False)
                     if cfg.stage_c_patience is not None and es["bad"] >= cfg.stage_c_patience:
                         if progress:
                             print(f"stage C: early stop at step {step + 1} (best val {es['best']:.4f} at "
@@ -574,10 +593,9 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     finally:
         bar.close()
         logf.close()
-    (out / "encoder.json").write_text(json.dumps(dict(preset=cfg.encoder, out_dim=out_dim, n_units=ecfg.n_units,
-                                                      objective=objective, steps=int(state.step), policy=str(policy_dir),
-                                                      best_step=es["best_step"], best_val_loss=es["best"]),
-                                                 indent=1))
+    outputs.write_json(out / "encoder.json", dict(preset=cfg.encoder, out_dim=out_dim, n_units=ecfg.n_units,
+                                                  objective=objective, steps=int(state.step), policy=str(policy_dir),
+                                                  best_step=es["best_step"], best_val_loss=es["best"]), lock=False)
     store.close()
     return {"step": int(state.step), "best_step": es["best_step"], "best_val_loss": es["best"], **m}
 

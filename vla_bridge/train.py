@@ -5,7 +5,10 @@ patch-embed convs; trainable = LoRA + action head + proprio projector (``lora=Fa
 AdamW lr 5e-4 constant (torch defaults otherwise, as OFT), batch 8, L1 on normalised action chunks, bf16
 autocast on CUDA, OFT's image augmentation (random 90 % crop + brightness/contrast/saturation/hue).
 Checkpoints every ``save_every`` steps in the OFT layout (``checkpoint-{step:06d}/``) plus ``trainer_state.pt``
-(optimizer, step, RNG); ``resume=True`` continues from the newest one; CSV log ``log.csv``; tqdm bar.
+(optimizer, step, RNG) and ``checksums.json`` (sha256 of every file + the run id), written under a temporary name
+and renamed; the output directory records the run fingerprint (``brainvla_jax.train.rundir``): another run's
+directory is refused, and ``resume=True`` continues from the newest checkpoint of this run whose checksums
+match and whose weights load and are finite (skipped ones are reported); CSV log ``log.csv``; tqdm bar.
 
 Batches come from ``batch_fn(step) -> dict``:
     images        uint8 [B, H, W, 3]   torch, numpy or JAX (DLPack)  — full frames when ``image_crop="random"``
@@ -41,6 +44,7 @@ from vla_bridge.prismatic import preprocess_images
 from vla_bridge.tokenizer import PromptTokenizer
 
 TRAINER_STATE = "trainer_state.pt"
+CHECKSUMS = "checksums.json"
 #: Batch entries read by the torch policy in stage C; the encoder / alignment functions get the rest.
 TORCH_KEYS = ("images", "proprio", "actions", "proprio_norm", "actions_norm", "instructions")
 
@@ -89,6 +93,39 @@ def prepare_for_stage_b(model: OFTPolicyModel, *, lora: bool = True) -> OFTPolic
 def _checkpoints(out_dir: Path) -> dict[int, Path]:
     return {int(p.name.split("-")[1]): p for p in out_dir.glob("checkpoint-*")
             if p.is_dir() and p.name.split("-")[1].isdigit() and (p / TRAINER_STATE).is_file()}
+
+
+def _file_hashes(ck: Path) -> dict[str, str]:
+    import hashlib
+
+    out = {}
+    for f in sorted(ck.rglob("*")):
+        if f.is_file() and f.name != CHECKSUMS:
+            h = hashlib.sha256()
+            with open(f, "rb") as fh:
+                for blk in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(blk)
+            out[str(f.relative_to(ck))] = h.hexdigest()
+    return out
+
+
+def _check_checkpoint(ck: Path, run_id: str) -> str | None:
+    """Why checkpoint ``ck`` must not be resumed from (None: its checksums and run id are right)."""
+    import json
+
+    try:
+        rec = json.loads((ck / CHECKSUMS).read_text())
+    except (OSError, ValueError) as e:
+        return f"no readable {CHECKSUMS} ({type(e).__name__})"
+    if rec.get("run_id") != run_id:
+        return "it belongs to another run"
+    now = _file_hashes(ck)
+    bad = sorted(k for k in set(rec.get("files", {})) | set(now) if rec.get("files", {}).get(k) != now.get(k))
+    return f"checksum mismatch in {', '.join(bad[:3])}" if bad else None
+
+
+def _finite_trainables(model) -> bool:
+    return all(bool(torch.isfinite(p).all()) for p in model.parameters() if p.requires_grad)
 
 
 def _load_trainables_(model: OFTPolicyModel, ckpt: Path) -> None:
@@ -158,7 +195,7 @@ def stage_b_loss(model: OFTPolicyModel, tokenizer: PromptTokenizer, images: torc
 def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: Callable[[int], Mapping],
                   stats: Mapping, out_dir: str | Path, cfg: StageBConfig = StageBConfig(), *,
                   resume: bool = False, base_dir: str | Path | None = None, progress: bool = True,
-                  dataset_key: str | None = None) -> dict:
+                  dataset_key: str | None = None, inputs: Mapping | None = None, force: bool = False) -> dict:
     """Run stage B; returns {"step", "loss" (last logged), "history": [(step, loss)], "checkpoint": path}.
 
     model: a policy on its training device (backbone typically bf16 on GPU; trainable parts are kept float32 —
@@ -166,11 +203,20 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
     dataset_statistics.json, or one entry) used to normalise proprio/actions and saved with every checkpoint.
     base_dir: the OpenVLA directory the backbone came from; checkpoints then hold adapter + heads only
     (``checkpoint_root="auto"``) and point back to it. Without it the (random) base is saved unmerged.
+    inputs: what else identifies the run (the caller's preset, the store's identity...), added to the run
+    fingerprint; force: discard the outputs of another (or this) run in ``out_dir`` instead of refusing.
     """
     from tqdm.auto import tqdm
 
+    from brainvla_jax import outputs
+    from brainvla_jax.train import rundir
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    fp = rundir.fingerprint("stage_b", stage_b={k: v for k, v in asdict(cfg).items() if k not in ("steps", "save_every", "log_every")},
+                            model=model.cfg, base_dir=None if base_dir is None else str(Path(base_dir).resolve()),
+                            stats=rundir.digest(stats), dataset_key=dataset_key, inputs=dict(inputs or {}))
+    run = rundir.prepare_run_dir(out, fp, resume=resume, force=force, budget={"steps": cfg.steps},
+                                 artifacts=("checkpoint-*", "log.csv", "final"))
     prepare_for_stage_b(model, lora=cfg.lora)
     dev = next(model.parameters()).device
     for mod in (model.action_head, model.proprio_projector):
@@ -185,31 +231,40 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     step = 0
-    if resume:
-        cks = _checkpoints(out)
-        if cks:
-            last = cks[max(cks)]
-            _load_trainables_(model, last)
-            st = torch.load(last / TRAINER_STATE, map_location="cpu", weights_only=True)
-            opt.load_state_dict(st["optimizer"])
-            step = int(st["step"])
-            gen.set_state(st["rng_aug"])
-            torch.set_rng_state(st["rng_torch"])
-            if dev.type == "cuda" and "rng_cuda" in st:
-                torch.cuda.set_rng_state(st["rng_cuda"], dev)
+    cks = _checkpoints(out) if run.resume else {}
+    for s_ in sorted(cks, reverse=True):  # the newest checkpoint of this run that verifies and loads
+        last = cks[s_]
+        why = _check_checkpoint(last, run.run_id)
+        if why is None:
+            try:
+                _load_trainables_(model, last)
+                st = torch.load(last / TRAINER_STATE, map_location="cpu", weights_only=True)
+                why = None if _finite_trainables(model) else "non-finite weights"
+            except Exception as e:  # a damaged file: any loader error means "not this one"
+                why = f"{type(e).__name__}: {str(e).strip()[:120]}"
+        if why is not None:
+            run.report(f"resume: skipping {last.name}: {why}")
+            continue
+        opt.load_state_dict(st["optimizer"])
+        step = int(st["step"])
+        gen.set_state(st["rng_aug"])
+        torch.set_rng_state(st["rng_torch"])
+        if dev.type == "cuda" and "rng_cuda" in st:
+            torch.cuda.set_rng_state(st["rng_cuda"], dev)
+        break
+    if cks and step == 0:
+        raise ValueError(f"--resume: none of the {len(cks)} checkpoints in {out} verifies (see above); pass --force "
+                         "to discard them and start over.")
     root = cfg.checkpoint_root
     if root == "auto":
         root = "none" if base_dir is not None else "unmerged"
     log_path = out / "log.csv"
-    kept = []
-    if step > 0 and log_path.is_file():  # drop rows logged after the checkpoint we resume from
-        with open(log_path, newline="") as f:
-            kept = [r for r in csv.reader(f)][1:]
-        kept = [r for r in kept if r and r[0].isdigit() and int(r[0]) <= step]
-    logf = open(log_path, "w", newline="")
+    header = ["step", "loss", "lr", "seconds", "samples_per_s"]
+    # drop rows logged after the checkpoint we resume from (atomically; a row cut short by a kill is dropped)
+    if not (step > 0 and rundir.truncate_csv(log_path, step)):
+        outputs.write_text(log_path, ",".join(header) + "\n", "training log", lock=False)
+    logf = open(log_path, "a", newline="")
     writer = csv.writer(logf)
-    writer.writerow(["step", "loss", "lr", "seconds", "samples_per_s"])
-    writer.writerows(kept)
     history, last_ck, loss_v = [], None, float("nan")
     model.train()
     n_train = trainable_parameter_count(model)
@@ -217,14 +272,22 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
     t_last = time.time()
 
     def save(s: int) -> Path:
+        import json
+        import shutil
+
         ck = out / f"checkpoint-{s:06d}"
-        save_policy(ck, model, tokenizer, step=s, stats=full_stats, root=root,
-                    extra_meta={"base_dir": None if base_dir is None else str(Path(base_dir).resolve()),
-                                "stage_b": asdict(cfg)})
-        st = {"step": s, "optimizer": opt.state_dict(), "rng_aug": gen.get_state(), "rng_torch": torch.get_rng_state()}
-        if dev.type == "cuda":
-            st["rng_cuda"] = torch.cuda.get_rng_state(dev)
-        torch.save(st, ck / TRAINER_STATE)
+        with outputs.atomic_write(ck, "checkpoint") as tmp:  # complete (with checksums) before it has its name
+            save_policy(tmp, model, tokenizer, step=s, stats=full_stats, root=root,
+                        extra_meta={"base_dir": None if base_dir is None else str(Path(base_dir).resolve()),
+                                    "stage_b": asdict(cfg)})
+            st = {"step": s, "optimizer": opt.state_dict(), "rng_aug": gen.get_state(),
+                  "rng_torch": torch.get_rng_state()}
+            if dev.type == "cuda":
+                st["rng_cuda"] = torch.cuda.get_rng_state(dev)
+            torch.save(st, tmp / TRAINER_STATE)
+            (tmp / CHECKSUMS).write_text(json.dumps({"run_id": run.run_id, "files": _file_hashes(tmp)}, indent=1))
+            if ck.is_dir() and not ck.is_symlink():
+                shutil.rmtree(ck)  # an earlier save of this same step of this run
         return ck
 
     try:

@@ -6,15 +6,24 @@ checkpoint behind (stale temporaries are cleaned on the next open). Saves are sy
 step's buffers may be donated to the next step right after ``save`` returns.
 
 Contents: ``state`` = {step, params, frozen, opt_state, rng} (the pytree leaves of the TrainState; the
-static graphdef/tx come from the state you restore into), ``meta`` = a JSON dict (loop bookkeeping).
+static graphdef/tx come from the state you restore into), ``meta`` = a JSON dict (loop bookkeeping) plus
+``state_sha256`` (a hash of every leaf's bytes, written by :meth:`Checkpointer.save` and checked on restore:
+a bit flip in a checkpoint is caught, not trained on).
+
+:meth:`Checkpointer.restore_valid` is what resume uses: the newest checkpoint that restores, matches the
+expected tree, has finite values, the right checksum and (optionally) the expected ``run_id``; every newer
+checkpoint it had to skip is reported with the reason.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+import sys
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 from brainvla_jax.train.state import TrainState
@@ -23,6 +32,24 @@ from brainvla_jax.train.state import TrainState
 def _tree(state: TrainState) -> dict:
     return {"step": state.step, "params": state.params, "frozen": state.frozen,
             "opt_state": state.opt_state, "rng": state.rng}
+
+
+def tree_digest(tree) -> str:
+    """sha256 over the dtype, shape and bytes of every leaf (in tree order)."""
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(jax.device_get(tree)):
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _finite(tree) -> bool:
+    for leaf in jax.tree.leaves(jax.device_get(tree)):
+        a = np.asarray(leaf)
+        if a.dtype.kind in "fc" and not np.all(np.isfinite(a)):
+            return False
+    return True
 
 
 class Checkpointer:
@@ -44,8 +71,9 @@ class Checkpointer:
 
     def save(self, step: int, state: TrainState, meta: dict[str, Any] | None = None) -> None:
         """Write ``state`` (and JSON ``meta``) as checkpoint ``step``; returns when it is on disk."""
-        args = ocp.args.Composite(state=ocp.args.StandardSave(_tree(state)),
-                                  meta=ocp.args.JsonSave(dict(meta or {})))
+        tree = _tree(state)
+        meta = {**dict(meta or {}), "state_sha256": tree_digest(tree)}
+        args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
         self._mgr.save(int(step), args=args, force=True)
         self._mgr.wait_until_finished()
 
@@ -86,9 +114,34 @@ class Checkpointer:
                     f"checkpoint {step} leaf {jax.tree_util.keystr(path)} is {a.dtype}{list(a.shape)}, the given "
                     f"state has {b.dtype}{list(b.shape)}; restore with a state built from the same config."
                 )
+        meta = dict(out["meta"] or {})
+        want = meta.get("state_sha256")
+        if want is not None and tree_digest(tree) != want:
+            raise ValueError(f"checkpoint {step} in {self.directory} is corrupt: its contents do not match the "
+                             "checksum written with it.")
+        if not _finite(tree):
+            raise ValueError(f"checkpoint {step} in {self.directory} holds NaN/inf values.")
         state = like.replace(step=tree["step"], params=tree["params"], frozen=tree["frozen"],
                              opt_state=tree["opt_state"], rng=tree["rng"])
-        return state, dict(out["meta"] or {})
+        return state, meta
+
+    def restore_valid(self, like: TrainState, run_id: str | None = None, report=None
+                      ) -> tuple[TrainState, dict[str, Any], int] | None:
+        """The newest checkpoint that restores and validates (tree, finite values, checksum, ``run_id`` when
+        given), as ``(state, meta, step)``; None if there is none. Skipped checkpoints are reported (stderr)."""
+        report = report or (lambda m: print(m, file=sys.stderr, flush=True))
+        for step in sorted(self.all_steps(), reverse=True):
+            try:
+                state, meta = self.restore(like, step)
+            except Exception as e:  # orbax / tensorstore raise many types for a damaged checkpoint
+                msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+                report(f"resume: skipping checkpoint {step} in {self.directory}: {type(e).__name__}: {msg}")
+                continue
+            if run_id is not None and meta.get("run_id") not in (None, run_id):
+                report(f"resume: skipping checkpoint {step} in {self.directory}: it belongs to another run")
+                continue
+            return state, meta, step
+        return None
 
     def close(self) -> None:
         self._mgr.close()

@@ -221,8 +221,13 @@ class CsvLog:
                 reader = csv.DictReader(f)
                 self.header = list(reader.fieldnames or [])
                 for r in reader:
-                    row = {k: _parse(k, v) for k, v in r.items()}
-                    if row["step"] <= resume_step:
+                    try:  # a row cut short by a kill mid-append is dropped (it is recomputed)
+                        if None in r or any(v is None for v in r.values()):
+                            continue
+                        row = {k: _parse(k, v) for k, v in r.items()}
+                    except ValueError:
+                        continue
+                    if row.get("step") is not None and row["step"] <= resume_step:
                         self.rows.append(row)
             self._rewrite()
         elif path:
@@ -233,13 +238,16 @@ class CsvLog:
     def _rewrite(self):
         if not self.path:
             return
-        tmp = self.path + ".tmp"
-        with open(tmp, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(self.header)
-            for r in self.rows:
-                w.writerow([_fmt(r.get(k)) for k in self.header])
-        os.replace(tmp, self.path)
+        import io
+
+        from brainvla_jax import outputs
+
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(self.header)
+        for r in self.rows:
+            w.writerow([_fmt(r.get(k)) for k in self.header])
+        outputs.write_text(self.path, buf.getvalue(), "training log", lock=False)
 
     def append(self, row: dict):
         self.rows.append(row)
@@ -319,9 +327,12 @@ def fit(init_state: TrainState, train_step_fn: StepFn, batch_fn: Callable[[int],
                  if cfg.ckpt_dir and cfg.keep_best and eval_fn is not None else None)
     meta = {"best_value": None, "best_step": None, "bad_evals": 0, "elapsed": 0.0, "stopped_early": False}
     state, resumed = init_state, False
-    if cfg.resume and ckpt.latest_step() is not None:
-        state, meta = ckpt.restore(like=init_state)
-        resumed = True
+    if cfg.resume:
+        found = ckpt.restore_valid(init_state)
+        if found is not None:
+            state, meta, _ = found
+            meta = {k: v for k, v in meta.items() if k != "state_sha256"}
+            resumed = True
     start = int(state.step)
     log = CsvLog(cfg.log_path, resume_step=start if resumed else None)
     best_state = None

@@ -1,0 +1,207 @@
+"""Run directories that know who they are: a fingerprint of a run's inputs in ``run.json``.
+
+Every training command (stage B ``train-policy``, stage C ``train-encoder``) writes ``run.json`` into its
+output directory before its first step: ``{"fingerprint": {...}, "run_id": sha256(fingerprint), "budget":
+{...}}``. The fingerprint holds what decides the run's numbers — the kind of run, the resolved config, the data
+identity (the store's ``content_sha256``), the seed and any other input (the stage B policy of a stage C run);
+the budget (total steps) is recorded but not compared, so ``--resume --steps N`` may extend a run.
+
+:func:`prepare_run_dir` applies the rules of issue #12:
+
+- ``--resume`` into a directory of another run (fingerprint differs) is refused and the differing fields named;
+- a fresh run refuses a directory that already holds checkpoints/logs of any run (same run: "pass --resume";
+  another or an unknown run: "pick another --out"), unless ``force`` — then exactly those artifacts are removed
+  (other files are left alone);
+- ``--resume`` into an empty directory says so and starts at step 0.
+
+Checkpoints carry the ``run_id`` in their metadata; a resume skips (and reports) any checkpoint of another run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from brainvla_jax import outputs
+
+RUN_FILE = "run.json"
+
+
+def _jsonable(x):
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {f.name: _jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    return repr(x)
+
+
+def digest(obj) -> str:
+    """sha256 of the canonical JSON of ``obj``."""
+    return hashlib.sha256(json.dumps(_jsonable(obj), sort_keys=True).encode()).hexdigest()
+
+
+def store_identity(store) -> dict:
+    """Data identity of an :class:`~brainvla_jax.data.episodes.EpisodeStore` (content, not path)."""
+    return {"dataset": store.dataset, "content_sha256": store.content_id}
+
+
+def run_identity(directory: str | os.PathLike) -> dict:
+    """Identity of an upstream run directory (e.g. the stage B policy of stage C): its run_id if it has one."""
+    d = Path(directory)
+    try:
+        rec = json.loads((d / RUN_FILE).read_text())
+        return {"run_id": rec["run_id"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {"path": os.path.abspath(d)}
+
+
+def fingerprint(kind: str, **inputs: Any) -> dict:
+    """The fingerprint of a run: ``kind`` plus its inputs, normalised to JSON (dataclasses become dicts)."""
+    return {"kind": kind, **{k: _jsonable(v) for k, v in inputs.items()}}
+
+
+@dataclasses.dataclass
+class RunDir:
+    path: Path
+    run_id: str
+    fingerprint: dict
+    resume: bool  # True: continue from this run's checkpoints (if any)
+
+    def report(self, msg: str) -> None:
+        print(f"{self.path}: {msg}", file=sys.stderr, flush=True)
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k, "<absent>"), b.get(k, "<absent>"), f"{prefix}.{k}" if prefix else k)
+        return out
+    return [] if a == b else [f"{prefix}: {_short(a)} (that run) vs {_short(b)} (this one)"]
+
+
+def _short(v) -> str:
+    s = json.dumps(v) if not isinstance(v, str) else repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _present(path: Path, artifacts: Iterable[str]) -> list[Path]:
+    found = []
+    for pat in artifacts:
+        found += [p for p in path.glob(pat) if p.exists() or p.is_symlink()]
+    return sorted(set(found))
+
+
+def _remove(paths: Iterable[Path]) -> None:
+    for p in paths:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+def prepare_run_dir(out: str | os.PathLike, fp: dict, *, resume: bool, force: bool = False,
+                    artifacts: Iterable[str] = ("ckpt*", "checkpoint-*", "log.csv", "final"),
+                    budget: Mapping | None = None) -> RunDir:
+    """Check ``out`` against the run fingerprint ``fp`` and record it (see the module docstring).
+
+    artifacts: glob patterns of what this kind of run writes into ``out`` (checked, and removed by ``force``).
+    Raises ValueError (with the fix) when the directory belongs to another run or a fresh run would mix with
+    an earlier one.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory; give a run directory (new or of this run).")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(outputs.os_error_message(out, e, "create the run directory")) from e
+    run_id = digest(fp)
+    rec_path = out / RUN_FILE
+    outputs.hold(rec_path, "run directory")
+    found = _present(out, artifacts)
+    prev = None
+    if rec_path.exists():
+        try:
+            prev = json.loads(rec_path.read_text())
+            prev_fp, prev_id = prev["fingerprint"], prev["run_id"]
+        except (ValueError, KeyError, TypeError) as e:
+            if not force:
+                raise ValueError(f"{rec_path} is unreadable ({e}); the run in {out} cannot be identified. Pick "
+                                 "another --out, or pass --force to discard its checkpoints and start over.") from None
+            prev = None
+    rd = RunDir(out, run_id, fp, resume)
+    if prev is None:
+        if found and not force:
+            names = ", ".join(p.name for p in found[:3])
+            raise ValueError(f"--out {out} holds outputs of an unidentified run ({names}; no {RUN_FILE}: another or "
+                             "an older version's run), which would be mixed with or resumed as this one. Pick "
+                             "another --out, or pass --force to discard them.")
+        if found:
+            _remove(found)
+            rd.report(f"--force: removed {len(found)} outputs of an unidentified earlier run")
+        if resume:
+            rd.report("--resume: no earlier run here; starting from step 0")
+        rd.resume = False
+    elif prev_id != run_id:
+        diffs = _diff(prev_fp, fp)
+        if not force:
+            raise ValueError(f"--out {out} holds another run (run.json differs in {'; '.join(diffs[:3])}"
+                             f"{'; ...' if len(diffs) > 3 else ''}). "
+                             + ("--resume continues only the same run; " if resume else "")
+                             + "pick another --out, or pass --force to discard that run and start over.")
+        _remove(found)
+        rd.report(f"--force: discarded the earlier run ({len(found)} outputs; it differed in {diffs[0]})")
+        rd.resume = False
+    elif not resume and found:
+        if not force:
+            raise ValueError(f"--out {out} already holds this run ({', '.join(p.name for p in found[:3])}); pass "
+                             "--resume to continue it, or --force to discard it and start over.")
+        _remove(found)
+        rd.report(f"--force: discarded the earlier outputs of this run ({len(found)})")
+    outputs.write_json(rec_path, {"run_id": run_id, "fingerprint": fp, "budget": _jsonable(dict(budget or {}))},
+                       "run fingerprint", indent=1)
+    return rd
+
+
+def count(value: int | None, default: int, name: str = "--steps") -> int:
+    """``value`` if given (must be >= 1), else ``default``: never the ``value or default`` idiom (0 is not None)."""
+    if value is None:
+        return int(default)
+    if int(value) < 1:
+        raise ValueError(f"{name} must be >= 1, got {value}; omit it to use the preset's {default}.")
+    return int(value)
+
+
+def truncate_csv(path: str | os.PathLike, step: int) -> bool:
+    """Keep the header and the rows with step <= ``step`` of a CSV log (atomically; rows cut short by a kill
+    or unparsable are dropped). Returns False if there is no usable log (then start a new one)."""
+    import csv
+    import io
+
+    path = Path(path)
+    if not path.is_file():
+        return False
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return False
+    keep = [rows[0]] + [r for r in rows[1:] if len(r) == len(rows[0]) and r[0].isdigit() and int(r[0]) <= step]
+    buf = io.StringIO()
+    csv.writer(buf).writerows(keep)
+    outputs.write_text(path, buf.getvalue(), "training log", lock=False)
+    return True
