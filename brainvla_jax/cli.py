@@ -34,7 +34,7 @@ class _Group(TyperGroup):
         except ValueError as e:
             if ctx.meta.get("brainvla_debug") or os.environ.get("BRAINVLA_DEBUG") == "1":
                 raise
-            typer.echo(f"Error: {e}", err=True)
+            typer.echo("Error: " + " ".join(str(e).split()), err=True)  # one line, whatever the message
             typer.echo("(run `brainvla --debug ...` for the traceback)", err=True)
             ctx.exit(USER_ERROR)
 

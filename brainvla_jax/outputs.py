@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import errno
 import fcntl
@@ -49,18 +50,11 @@ def _lock_path(path: Path) -> Path:
     return path.parent / f".{path.name}.lock"
 
 
-@contextlib.contextmanager
-def exclusive(path: str | os.PathLike, what: str = "output") -> Iterator[None]:
-    """Hold the advisory write lock of ``path`` (non-blocking): a second holder fails at once.
-
-    Re-entrant within one process. The lock file is removed on release (re-checked by inode on acquire,
-    so a racing remover cannot hand two processes the lock).
-    """
-    path = Path(os.path.abspath(os.fspath(path)))
+def _acquire(path: Path, what: str) -> int | None:
+    """Lock ``path`` (non-blocking); None if this process holds it already."""
     key = str(path)
     if key in _HELD:
-        yield
-        return
+        return None
     lp = _lock_path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -90,24 +84,42 @@ def exclusive(path: str | os.PathLike, what: str = "output") -> Iterator[None]:
         os.write(fd, f"{os.getpid()}\n".encode())
     except OSError:
         pass  # the pid is informative only
+    return fd
+
+
+def _release(path: Path, fd: int) -> None:
+    _HELD.pop(str(path), None)
+    with contextlib.suppress(OSError):
+        os.unlink(_lock_path(path))
+    os.close(fd)
+
+
+@contextlib.contextmanager
+def exclusive(path: str | os.PathLike, what: str = "output") -> Iterator[None]:
+    """Hold the advisory write lock of ``path`` (non-blocking): a second holder fails at once.
+
+    Re-entrant within one process. The lock file is removed on release (re-checked by inode on acquire,
+    so a racing remover cannot hand two processes the lock).
+    """
+    path = Path(os.path.abspath(os.fspath(path)))
+    fd = _acquire(path, what)
     try:
         yield
     finally:
-        _HELD.pop(key, None)
-        with contextlib.suppress(OSError):
-            os.unlink(lp)
-        os.close(fd)
+        if fd is not None:
+            _release(path, fd)
 
 
 def hold(path: str | os.PathLike, what: str = "output") -> None:
     """Take the write lock of ``path`` for the rest of this process (released by the OS when it exits):
     a training run holds its run directory so a second run into it fails at once."""
-    cm = exclusive(path, what)
-    cm.__enter__()
-    _KEEP.append(cm)
+    _acquire(Path(os.path.abspath(os.fspath(path))), what)
 
 
-_KEEP: list = []
+@atexit.register
+def _release_all() -> None:
+    for key, fd in list(_HELD.items()):
+        _release(Path(key), fd)
 
 
 def _fsync_dir(d: Path) -> None:

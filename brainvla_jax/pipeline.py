@@ -6,7 +6,6 @@ Stages that need the torch policy call :mod:`vla_bridge.stages` (imported inside
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -361,7 +360,7 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
     scfg = StageBConfig(steps=n_steps, batch_size=cfg.stage_b_batch, lr=cfg.stage_b_lr,
                         lora=lora, save_every=min(cfg.ckpt_every, n_steps),
                         bf16=dev.type == "cuda", dataset_name=f"brainvla_{store.dataset}")
-    inputs = dict(preset=dataclasses.replace(cfg, stage_b_steps=0), data=rundir.store_identity(store),
+    inputs = dict(preset=rundir.config_without(cfg, "stage_b_steps"), data=rundir.store_identity(store),
                   fraction=fraction)
     res = train_stage_b(model, tok, stage_b_batches(store, scfg.batch_size, fraction=fraction, cfg=cfg), store.stats, out, scfg,
                         resume=resume, base_dir=base, progress=progress, inputs=inputs, force=force)
@@ -463,7 +462,7 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     out = Path(out)
     store = EpisodeStore(store_path)
     total = rundir.count(steps, cfg.stage_c_steps)
-    fp = rundir.fingerprint("stage_c", config=dataclasses.replace(cfg, stage_c_steps=0), objective=objective,
+    fp = rundir.fingerprint("stage_c", config=rundir.config_without(cfg, "stage_c_steps"), objective=objective,
                             data=rundir.store_identity(store), fraction=fraction, seed=0,
                             policy=None if policy_dir is None else rundir.run_identity(policy_dir))
     run = rundir.prepare_run_dir(out, fp, resume=resume, force=force, budget={"steps": total},

@@ -58,7 +58,7 @@ def test_statistics_file_beside_store(tmp_path, debug_stores):
 
     p = debug_stores["m2"].with_name("dataset_statistics.json")
     raw = json.loads(p.read_text())
-    assert list(raw) == ["brainvla_m2"]
+    assert set(raw) == {"brainvla_h1", "brainvla_m2"}  # the H1 store beside it keeps its entry (merged)
     stats = normalize.load_statistics(p, "brainvla_m2", action_dim=2, proprio_dim=2)
     with EpisodeStore(debug_stores["m2"]) as s:
         np.testing.assert_allclose(stats["action"]["q99"], s.stats["action"]["q99"])

@@ -105,10 +105,15 @@ class EpisodeStore:
         self.path = Path(path)
         if not self.path.exists():
             raise ValueError(f"episode store {self.path} does not exist; build it with `brainvla build`")
+        if self.path.is_dir():
+            raise ValueError(f"episode store {self.path} is a directory; give the store file (.h5) written by "
+                             "`brainvla build --out`")
         try:
             self._f = h5py.File(self.path, "r")
         except OSError as e:
-            raise ValueError(f"episode store {self.path} is not a readable HDF5 file ({e}); rebuild it with "
+            why = " ".join(str(e).split())
+            why = why if len(why) <= 120 else why[:117] + "..."
+            raise ValueError(f"episode store {self.path} is not a readable HDF5 file ({why}); rebuild it with "
                              "`brainvla build`") from e
         self._validate()
 
@@ -122,7 +127,8 @@ class EpisodeStore:
         try:
             return self._f[name][sel]
         except OSError as e:
-            raise ValueError(f"episode store {self.path}: dataset {name!r} is corrupt ({e}); rebuild the store "
+            why = " ".join(str(e).split())[:120]
+            raise ValueError(f"episode store {self.path}: dataset {name!r} is corrupt ({why}); rebuild the store "
                              "with `brainvla build`.") from e
 
     def _validate(self):
@@ -354,6 +360,8 @@ class _Writer:
         kw = dict(fletcher32=True, **(self.COMP if compress and data.size else {}))
         if data.size:
             kw["chunks"] = True
+        elif 0 in data.shape[1:]:
+            kw = {}  # nothing to checksum, and HDF5 cannot chunk a zero-width row
         else:
             kw.update(chunks=(1,) + data.shape[1:] if data.ndim else None, maxshape=(None,) + data.shape[1:])
         group.create_dataset(name, data=data, **kw)
@@ -409,6 +417,7 @@ def _store_image(*, dataset, n_units, stats, pose_map, sessions, episodes, chunk
     lengths = np.array([len(e["action"]) for e in episodes], np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if len(episodes) else np.zeros(0, np.int64)
     w = _Writer()
+    D = ACTION_DIM.get(dataset, 1)
     f = h5py.File(f"mem-{os.getpid()}-{id(w)}.h5", "w", driver="core", backing_store=False, libver="latest")
     try:
         attrs = dict(schema_version=SCHEMA_VERSION, dataset=dataset, chunk=chunk, n_units=n_units,
@@ -430,7 +439,7 @@ def _store_image(*, dataset, n_units, stats, pose_map, sessions, episodes, chunk
             "stop_bin": np.array([e["stop_bin"] for e in episodes], np.int64),
             "offset": offsets, "length": lengths,
             "split": np.array([e["split"].encode() for e in episodes], dtype="S16"),
-            "init_pose": np.array([e["init_pose"] for e in episodes], np.float32),
+            "init_pose": np.array([e["init_pose"] for e in episodes], np.float32).reshape(-1, D),
             "item_pos": np.array([e["item_pos"] for e in episodes], np.float32).reshape(-1, 3),
             "target_pos": np.array([e["target_pos"] for e in episodes], np.float32).reshape(-1, 3),
             "goal": np.array([e["goal"] for e in episodes], np.float32).reshape(-1, 2),
@@ -439,7 +448,9 @@ def _store_image(*, dataset, n_units, stats, pose_map, sessions, episodes, chunk
         for k, v in cols.items():
             w(ge, k, v)
         gb = f.create_group("bins")
-        cat = lambda key, dt: np.concatenate([np.asarray(e[key], dt) for e in episodes]) if episodes else np.zeros(0, dt)
+        empty = {"pose": (0, D), "action": (0, D), "qpos": (0, 0), "mocap_pos": (0, 0, 3)}
+        cat = lambda key, dt: (np.concatenate([np.asarray(e[key], dt) for e in episodes]) if episodes
+                               else np.zeros(empty.get(key, (0,)), dt))
         ch = [action_chunks(np.asarray(e["action"], np.float32), chunk) for e in episodes]
         seg_rows, seg_of_bin, r = [], [], 0
         for k, e in enumerate(episodes):
@@ -451,7 +462,7 @@ def _store_image(*, dataset, n_units, stats, pose_map, sessions, episodes, chunk
             seg_of_bin.append(sb)
         bins = {
             "pose": cat("pose", np.float32), "action": cat("action", np.float32),
-            "chunk": np.concatenate([c for c, _ in ch]) if ch else np.zeros((0, chunk, 1), np.float32),
+            "chunk": np.concatenate([c for c, _ in ch]) if ch else np.zeros((0, chunk, D), np.float32),
             "chunk_mask": np.concatenate([m for _, m in ch]) if ch else np.zeros((0, chunk), bool),
             "instruction_id": cat("instruction_id_bins", np.int32), "eval_mask": cat("eval_mask", bool),
             "segment": np.concatenate(seg_of_bin) if seg_of_bin else np.zeros(0, np.int32),
@@ -552,7 +563,10 @@ def build_from_recordings(recordings_by_split: dict[str, list], out: str | Path,
     from brainvla_jax import outputs
 
     out = check_output_path(out, force)
-    with outputs.exclusive(out, "episode store"):
+    stats_path = out.with_name("dataset_statistics.json")
+    with outputs.exclusive(out, "episode store"), outputs.exclusive(stats_path, "dataset statistics"):
+        if stats_path.exists():  # a foreign file there fails now, before the replay and before anything changes
+            outputs.merge_json(stats_path, {}, "dataset statistics", force=force)
         return _build_locked(recordings_by_split, out, dataset=dataset, progress=progress, snap_tol=snap_tol,
                              force=force)
 
@@ -649,10 +663,7 @@ def _build_locked(recordings_by_split, out: Path, *, dataset, progress, snap_tol
     normalize.validate_statistics(stats, name=name)
     stats_path = out.with_name("dataset_statistics.json")
     entry = json.loads(json.dumps(stats, default=lambda o: np.asarray(o).tolist()))
-    # check the sidecar before writing the store, so a foreign file there fails before anything changes
     with outputs.exclusive(stats_path, "dataset statistics"):
-        if stats_path.exists():
-            outputs.merge_json(stats_path, {}, "dataset statistics", force=force)
         write_store(out, dataset=dataset, n_units=n_units, stats=stats, pose_map=(scale, offset),
                     sessions=sessions, episodes=episodes, force=force)
         outputs.merge_json(stats_path, {name: entry}, "dataset statistics", force=force)

@@ -69,6 +69,11 @@ def run_identity(directory: str | os.PathLike) -> dict:
         return {"path": os.path.abspath(d)}
 
 
+def config_without(cfg, *budget_fields: str) -> dict:
+    """``cfg`` (a dataclass) as a JSON dict without the budget fields (recorded in run.json's budget instead)."""
+    return {k: v for k, v in _jsonable(cfg).items() if k not in budget_fields}
+
+
 def fingerprint(kind: str, **inputs: Any) -> dict:
     """The fingerprint of a run: ``kind`` plus its inputs, normalised to JSON (dataclasses become dicts)."""
     return {"kind": kind, **{k: _jsonable(v) for k, v in inputs.items()}}
