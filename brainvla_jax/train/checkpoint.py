@@ -74,6 +74,9 @@ class Checkpointer:
         tree = _tree(state)
         meta = {**dict(meta or {}), "state_sha256": tree_digest(tree)}
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
+        self._mgr.reload()
+        if int(step) in self._mgr.all_steps():  # a damaged one skipped on resume, now recomputed
+            self._mgr.delete(int(step))
         self._mgr.save(int(step), args=args, force=True)
         self._mgr.wait_until_finished()
 
