@@ -21,7 +21,11 @@ def test_bad_choice_is_a_usage_error_listing_the_choices(debug_stores, tmp_path,
 @pytest.mark.parametrize("cmd, opt", [("build", "--dataset"), ("rollout", "--split"), ("rollout", "--modality"),
                                       ("train-encoder", "--objective"), ("train-policy", "--preset")])
 def test_help_shows_the_choices(cmd, opt):
-    r = invoke(cmd, "--help")
+    from typer.testing import CliRunner
+
+    from brainvla_jax.cli import app
+
+    r = CliRunner().invoke(app, [cmd, "--help"], env={"COLUMNS": "250"})
     want = {"--dataset": "h1|m2", "--split": "train|val|test", "--modality": "neural+vision",
             "--objective": "align|action|both|poyo", "--preset": "debug-d2"}[opt]
     flat = "".join(ch for ch in r.output if ch not in " \n│")  # rich wraps the help in a box
