@@ -118,7 +118,7 @@ class Checkpointer:
                     f"state has {b.dtype}{list(b.shape)}; restore with a state built from the same config."
                 )
         meta = dict(out["meta"] or {})
-        want = meta.get("state_sha256")
+        want = meta.pop("state_sha256", None)
         if want is not None and tree_digest(tree) != want:
             raise ValueError(f"checkpoint {step} in {self.directory} is corrupt: its contents do not match the "
                              "checksum written with it.")
