@@ -129,12 +129,18 @@ def rollout(store: Path = typer.Option(..., help="episode store (.h5)"),
 def baselines(store: Path = typer.Option(..., help="episode store (.h5)"),
               out: Path = typer.Option(Path("runs/baselines")),
               preset: str = typer.Option("tiny-d1"),
-              which: str = typer.Option("wiener,lstm,poyo", help="comma-separated: wiener, lstm, poyo")):
+              which: str = typer.Option("wiener,lstm,poyo", help="comma-separated: wiener, lstm, cyclegan, poyo, "
+                                        "ndt2, nomad, spint, ndt3, or the groups default | extra | all")):
     """Train and evaluate the baselines (R² and open-loop replay SR on the test sessions)."""
     from brainvla_jax import pipeline
+    from brainvla_jax.baselines import resolve_baselines
 
     cfg = _pipeline(preset)
-    rows = pipeline.run_baselines(cfg, store, out, which=[w.strip() for w in which.split(",") if w.strip()])
+    try:
+        names = resolve_baselines(which)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--which")
+    rows = pipeline.run_baselines(cfg, store, out, which=names)
     for r in rows:
         typer.echo(r)
 
@@ -142,11 +148,19 @@ def baselines(store: Path = typer.Option(..., help="episode store (.h5)"),
 @app.command()
 def quickstart(out: Path = typer.Option(Path("runs/quickstart"), help="output folder"),
                preset: str = typer.Option("tiny", help="tiny (D1 + D2) | debug (seconds; for tests)"),
-               datasets: str = typer.Option("h1,m2", help="comma-separated: h1, m2")):
+               datasets: str = typer.Option("h1,m2", help="comma-separated: h1, m2"),
+               baselines: str = typer.Option("default", help="Table 1 baselines: default (wiener, lstm, poyo) | "
+                                             "all (+ cyclegan, ndt2, nomad, spint, ndt3; ~+5 min) | a list")):
     """The embedded default end to end: synth → build → train-policy → train-encoder → rollout → report."""
     from brainvla_jax import pipeline
+    from brainvla_jax.baselines import resolve_baselines
 
-    pipeline.quickstart(out, preset=preset, datasets=[d.strip() for d in datasets.split(",") if d.strip()])
+    try:
+        which = resolve_baselines(baselines)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--baselines")
+    pipeline.quickstart(out, preset=preset, datasets=[d.strip() for d in datasets.split(",") if d.strip()],
+                        baselines=which)
 
 
 def main():  # console script

@@ -208,7 +208,9 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
     """Train each baseline on the training split (early stopping on validation), decode the test sessions
     causally, score R² and open-loop replay SR. Writes ``baselines.md/.csv/.json`` into ``out``."""
     from brainvla_jax import evaluate
+    from brainvla_jax.baselines import resolve_baselines
 
+    which = resolve_baselines(which)  # unknown names fail before any training ("did you mean")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     store = EpisodeStore(store_path)
@@ -241,8 +243,15 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
         elif name == "poyo":
             pred = _poyo_predict(cfg, store, test_sessions, out / "poyo", progress=progress)
             label = "POYO"
-        else:
-            raise ValueError(f"unknown baseline {name!r}; available: wiener, lstm, poyo")
+        else:  # CycleGAN+WF, NoMAD-inspired, SPINT, NDT2-style, NDT3-style (brainvla_jax.baselines)
+            from brainvla_jax import baselines
+
+            segs = _episode_segments(store, arrays)
+            pred = baselines.train_and_decode(name, cfg, [{**a, "segments": segs[s]} for s, a in zip(
+                sessions_of(store, "train"), tr)], [{**a, "segments": segs[s]} for s, a in zip(
+                sessions_of(store, "val"), va)], {s: {"counts": arrays[s]["counts"], "segments": segs[s]}
+                                                  for s in test_sessions}, out / name, progress=progress)
+            label = baselines.BASELINES[name].label
         preds = []
         for k in test_eps:
             e = store.episode(int(k))
@@ -255,6 +264,12 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
     evaluate.write_table(results, out, "baselines", title=f"Baselines on {store.dataset} test sessions")
     store.close()
     return results
+
+
+def _episode_segments(store: EpisodeStore, arrays: dict) -> dict[str, list[tuple[int, int]]]:
+    """{session: [(start_bin, stop_bin)] of its episodes} (trial bounds: unlabelled structure)."""
+    starts, stops = store.column("episodes", "start_bin"), store.column("episodes", "stop_bin")
+    return {s: [(int(starts[k]), int(stops[k])) for k in a["episodes"]] for s, a in arrays.items()}
 
 
 def _poyo_predict(cfg, store: EpisodeStore, test_sessions, run_dir: Path, progress=True) -> dict:
@@ -839,9 +854,11 @@ def export_frames(store_path, out_dir, max_frames=64):
 # ------------------------------------------------------------------------------------------------------------
 # quickstart: the embedded default end to end
 
-def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool = True, seed: int = 0) -> list[dict]:
+def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool = True, seed: int = 0,
+               baselines=("wiener", "lstm", "poyo")) -> list[dict]:
     """synth → build → train-policy (stage B) → train-encoder (stage C) → rollout on held-out → report,
-    plus the Table 1 baselines (Wiener filter, LSTM, POYO) on the same test sessions.
+    plus the Table 1 baselines (default Wiener filter, LSTM, POYO; ``baselines="all"`` adds CycleGAN+WF,
+    NDT2-style, NoMAD-inspired, SPINT, NDT3-style) on the same test sessions.
 
     preset "tiny" runs the pipeline presets tiny-d1 / tiny-d2 on the simulator's tiny tree; "debug" is the
     seconds-scale version the tests run. Writes ``table1.md/.csv``, ``report.json`` and per-stage folders.
@@ -883,8 +900,8 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
             build_store(data, ds, store, progress=progress)
         tick(f"{ds} build", t0)
         t0 = time.time()
-        rows += run_baselines(cfg, store, d / "baselines", progress=progress)
-        tick(f"{ds} baselines (WF, LSTM, POYO)", t0)
+        rows += run_baselines(cfg, store, d / "baselines", which=baselines, progress=progress)
+        tick(f"{ds} baselines", t0)
         t0 = time.time()
         train_policy(cfg, store, d / "policy", progress=progress)
         tick(f"{ds} stage B", t0)

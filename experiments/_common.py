@@ -12,7 +12,7 @@ Stages are cached in one output folder, so all scripts pointed at the same ``--o
     OUT/<ds>/policy/              stage B, LoRA + task heads             (ensure_policy(lora=True))
     OUT/<ds>/policy_heads/        stage B, frozen backbone + task heads  (ensure_policy(lora=False))
     OUT/<ds>/encoder/             stage C                                (ensure_encoder)
-    OUT/<ds>/baselines/           WF / LSTM / POYO results               (ensure_baselines)
+    OUT/<ds>/baselines/           baseline results (WF, LSTM, POYO, ...) (ensure_baselines)
     OUT/<ds>/rollouts/<tag>/      scored causal rollouts per modality    (ensure_rollouts)
     OUT/<name>.md/.csv/.png/.json the experiment's table and figure
 
@@ -441,18 +441,22 @@ def ensure_encoder(ctx: Context, ds: str, policy_dir: Path | None = None) -> Pat
     return d
 
 
-BASELINE_LABELS = {"wiener": "Wiener filter", "lstm": "RNN (LSTM)", "poyo": "POYO"}
+def _baseline_labels() -> dict[str, str]:
+    from brainvla_jax.baselines import BASELINES
+
+    return {k: v.label for k, v in BASELINES.items()}
+
+
+#: name -> Table 1 label of every baseline (brainvla_jax.baselines.BASELINES).
+BASELINE_LABELS = _baseline_labels()
 
 
 def ensure_baselines(ctx: Context, ds: str, which: Sequence[str] = ("wiener", "lstm", "poyo")) -> list[dict]:
     """Scored baselines (pipeline.run_baselines) as EvalResult JSON dicts, cached per method."""
     from brainvla_jax import pipeline
+    from brainvla_jax.baselines import resolve_baselines
 
-    for w in which:
-        if w not in BASELINE_LABELS:
-            from brainvla_jax.config import did_you_mean
-
-            raise ValueError(f"unknown baseline {w!r}: expected {', '.join(BASELINE_LABELS)}.{did_you_mean(w, BASELINE_LABELS)}")
+    which = resolve_baselines(which)  # groups expand; unknown names: ValueError with "did you mean"
     store = ensure_store(ctx, ds)
     d = ctx.dir(ds) / "baselines"
     cfg = ctx.cfg(ds)

@@ -1,12 +1,14 @@
 """Table "Decoding performance comparison": BrainVLA vs. the baselines, R² and SR on D1 and D2.
 
 BrainVLA = stage B (LoRA-adapted policy) + stage C (spike encoder) evaluated by causal closed-loop rollouts on
-the held-out test sessions; the baselines (Wiener filter, LSTM, POYO; ``pipeline.run_baselines``) decode the
-same sessions causally and get their SR from open-loop replay of the decoded velocities. Numbers are mean ±
-std over test sessions. The paper's other baselines (CycleGAN+WF, NDT2, NoMAD, SPINT, NDT3) are not in the
-pipeline yet.
+the held-out test sessions; the baselines (``pipeline.run_baselines``; default Wiener filter, LSTM, POYO,
+``--baselines all`` adds CycleGAN+WF, NDT2-style, NoMAD-inspired, SPINT and NDT3-style) decode the same sessions
+causally and get their SR from open-loop replay of the decoded velocities. Rows marked "transductive" use
+unlabelled held-out neural data; the NDT3-style row's previous-behaviour inputs are its own predictions.
+Numbers are mean ± std over test sessions.
 
     python -m experiments.table1_decoding --preset tiny --out runs/exp
+    python -m experiments.table1_decoding --preset tiny --out runs/exp --baselines all
     python -m experiments.table1_decoding --preset paper --data /data/falcon --base /models/openvla-7b --out runs/paper
 
 Writes ``table1.md`` (paper layout), ``table1.csv`` (one line per method × dataset), ``table1.json``,
@@ -19,19 +21,27 @@ from experiments import _common as C
 
 #: The paper's Table "Decoding performance comparison" (mean R², SR), for reference in the JSON.
 PAPER = {"Wiener filter": (0.15, 0.13, 0.14, 0.19), "RNN (LSTM)": (0.32, 0.21, 0.18, 0.26),
-         "POYO": (0.14, 0.34, 0.12, 0.24), "BrainVLA": (0.65, 0.77, 0.46, 1.00)}
+         "CycleGAN+WF (transductive)": (-0.09, 0.07, -0.09, 0.12), "POYO": (0.14, 0.34, 0.12, 0.24),
+         "NDT2-style": (0.21, 0.16, 0.23, 0.24), "NoMAD-inspired (transductive)": (0.18, 0.30, 0.23, 0.36),
+         "SPINT (transductive)": (0.19, 0.06, 0.05, 0.15),
+         "NDT3-style (prev. behaviour: own predictions)": (0.25, 0.18, 0.29, 0.27),
+         "BrainVLA": (0.65, 0.77, 0.46, 1.00)}
 
 
 def parser():
     ap = C.make_parser(__doc__.split("\n")[0])
-    ap.add_argument("--baselines", default="wiener,lstm,poyo", help="comma-separated: wiener, lstm, poyo (or none)")
+    ap.add_argument("--baselines", default="default",
+                    help="comma-separated: wiener, lstm, cyclegan, poyo, ndt2, nomad, spint, ndt3, or the groups "
+                         "default (wiener, lstm, poyo) | extra | all | none")
     return ap
 
 
 def run(args) -> list[dict]:
     ctx = C.context_from_args(args)
     C.preflight(ctx)
-    which = [w.strip() for w in args.baselines.split(",") if w.strip() and w.strip() != "none"]
+    from brainvla_jax.baselines import resolve_baselines
+
+    which = resolve_baselines(args.baselines)  # before any store is built: a typo fails at once
     rows = []
     for ds in ctx.datasets:
         for res in C.ensure_baselines(ctx, ds, which):

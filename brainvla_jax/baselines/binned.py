@@ -77,10 +77,11 @@ class TrainBudget:
             raise ValueError(f"TrainBudget.steps_per_epoch must be >= 1 or None; got {self.steps_per_epoch}.")
 
     def in_dir(self, run_dir: str | Path | None, name: str) -> "TrainBudget":
-        """This budget with its CSV log (and checkpoints, if ``ckpt_dir`` was set) under ``run_dir/name``."""
+        """This budget with its CSV log (and checkpoints, if ``ckpt_dir`` was set) under ``run_dir/name``
+        (``run_dir`` itself for ``name=""``)."""
         if run_dir is None:
             return self
-        d = Path(run_dir) / name
+        d = Path(run_dir) / name if name else Path(run_dir)
         d.mkdir(parents=True, exist_ok=True)
         return dataclasses.replace(self, log_path=str(d / "log.csv"),
                                    ckpt_dir=str(d / "ckpt") if self.ckpt_dir else None)
