@@ -227,3 +227,15 @@ def test_bad_inputs_say_expected_and_got(data):
                           np.zeros((20, N)), segments=[(5, 30)])
     with pytest.raises(ValueError, match="steps_per_epoch"):
         TrainBudget(steps_per_epoch=0)
+
+
+def test_cli_which_and_quickstart_baselines_get_did_you_mean(tmp_path):
+    from typer.testing import CliRunner
+
+    from brainvla_jax.cli import app
+
+    r = CliRunner().invoke(app, ["baselines", "--store", str(tmp_path / "x.h5"), "--which", "wiener,ndt33"])
+    assert r.exit_code != 0 and "Did you mean 'ndt3'" in r.output, r.output
+    r = CliRunner().invoke(app, ["quickstart", "--out", str(tmp_path / "q"), "--baselines", "al"])
+    assert r.exit_code != 0 and "Did you mean 'all'" in r.output, r.output
+    assert not (tmp_path / "q").exists()  # refused before anything ran

@@ -15,8 +15,11 @@ an "NDT3-style" model trained from scratch on the training sessions. What is kep
 Decoding streams through a segment (a test episode, or the whole session): ŷ_k is computed from the window of
 the last ``window_bins`` bins of counts and the model's own predictions ŷ_{k−W} .. ŷ_{k−1}, zero (the training
 mean) before the segment start. Training uses the recorded previous behaviour (teacher forcing) with each
-previous-behaviour input zeroed with probability ``behaviour_dropout`` (ours, so that the model does not lean on
-inputs it will only see as its own estimates). Validation (early stopping) scores the same own-prediction
+previous-behaviour input zeroed with probability ``behaviour_dropout``, and, per bin with probability
+``own_rate``, replaced by the model's own (stop-gradient) estimate from a first teacher-forced pass —
+scheduled sampling (ours, so that the model does not lean on inputs it will only see as its own estimates; with
+teacher forcing alone the fed-back stream diverged on the tiny D1 store, R² −10). Fed-back estimates are
+clipped to ±``feedback_clip`` scaled units (ours). Validation (early stopping) scores the same own-prediction
 streaming on fixed validation segments of ``val_segment`` bins (ours).
 """
 
@@ -46,20 +49,25 @@ class NDT3Config:
     window_bins: int = 50
     neural_weight: float = 1.0
     behaviour_dropout: float = 0.5
-    val_segment: int = 32
+    own_rate: float = 0.5
+    feedback_clip: float = 5.0
+    val_segment: int = 64
     val_segments: int = 64
 
     def __post_init__(self):
         for f in ("dim", "layers", "heads", "mlp_ratio", "patch", "window_bins", "val_segment", "val_segments"):
             if int(getattr(self, f)) < 1:
                 raise ValueError(f"NDT3Config.{f} must be >= 1; got {getattr(self, f)}.")
-        if not 0 <= self.behaviour_dropout <= 1:
-            raise ValueError(f"NDT3Config.behaviour_dropout must be in [0, 1]; got {self.behaviour_dropout}.")
+        for f in ("behaviour_dropout", "own_rate"):
+            if not 0 <= getattr(self, f) <= 1:
+                raise ValueError(f"NDT3Config.{f} must be in [0, 1]; got {getattr(self, f)}.")
+        if self.feedback_clip <= 0:
+            raise ValueError(f"NDT3Config.feedback_clip must be > 0; got {self.feedback_clip}.")
 
 
 #: "paper": 6 layers × 256, 4 heads, 1 s context; "tiny": the 2-core CPU budget (ours).
 PRESETS = {"paper": NDT3Config(),
-           "tiny": NDT3Config(dim=48, layers=2, heads=4, mlp_ratio=2, window_bins=12, val_segment=24,
+           "tiny": NDT3Config(dim=48, layers=2, heads=4, mlp_ratio=2, window_bins=12, val_segment=48,
                               val_segments=32)}
 
 
@@ -110,8 +118,13 @@ def _prev(y: jax.Array) -> jax.Array:
 def ndt3_loss(model: NDT3, b: dict, key) -> tuple[jax.Array, dict]:
     cfg = model.cfg
     B, W, N = b["z"].shape
+    k1, k2, k3 = jax.random.split(key, 3)
     prev = _prev(b["y"] * b["ok"][..., None])
-    keep = jax.random.uniform(key, prev.shape) >= cfg.behaviour_dropout
+    if cfg.own_rate > 0:  # scheduled sampling: some previous inputs are the model's own (stopped) estimates
+        own, _ = model(b["z"], prev * (jax.random.uniform(k1, prev.shape) >= cfg.behaviour_dropout))
+        own = _prev(jax.lax.stop_gradient(jnp.clip(own, -cfg.feedback_clip, cfg.feedback_clip)))
+        prev = jnp.where(jax.random.uniform(k2, prev.shape[:2] + (1,)) < cfg.own_rate, own, prev)
+    keep = jax.random.uniform(k3, prev.shape) >= cfg.behaviour_dropout
     vel, log_rate = model(b["z"], prev * keep)
     l_vel = binned.mse_loss(vel, b)
     P = log_rate.shape[2]
@@ -131,7 +144,7 @@ def stream(model: NDT3, z_pad: jax.Array, ends: jax.Array, K: int, n_out: int) -
     def body(hist, k):  # hist [B, W, D]: own predictions for bins k−W .. k−1
         zw = z_pad[(ends + k)[:, None] + jnp.arange(1 - W, 1)[None, :]]
         vel, _ = model(zw, hist)
-        y = vel[:, -1]
+        y = jnp.clip(vel[:, -1], -model.cfg.feedback_clip, model.cfg.feedback_clip)
         return jnp.concatenate([hist[:, 1:], y[:, None]], axis=1), y
 
     _, ys = jax.lax.scan(body, jnp.zeros((B, W, n_out), jnp.float32), jnp.arange(K))
