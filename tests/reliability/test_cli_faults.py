@@ -42,7 +42,7 @@ def test_cli_modalities_match_the_policy_registry():
 def test_bad_baseline_name(debug_stores, tmp_path):
     r = invoke("baselines", "--store", debug_stores["m2"], "--preset", "debug-d2", "--which", "wiener,kalman",
                "--out", tmp_path / "b")
-    assert_user_error(r, "kalman", "wiener, lstm, poyo")
+    assert_user_error(r, "kalman", "Available: wiener, lstm")
     assert not (tmp_path / "b").exists()
 
 
