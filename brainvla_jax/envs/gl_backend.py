@@ -4,8 +4,9 @@ Why: on a host without an accelerator the JAX ray caster costs ~40 ms per 256² 
 ``mujoco.Renderer`` (EGL/OSMesa, Mesa's software rasteriser) draws the same frame in a few ms. On such hosts
 the observation renderer can call MuJoCo's renderer through ``jax.pure_callback`` **(ours)**: the poses still
 come from MJX inside the jitted rollout (geom/camera poses after kinematics + camlight), only the rasterising
-runs on the host, so nothing else in the rollout changes. With ``offsamples=0`` (set here on the host copy of
-the model) its pixels match the ray caster's to the parity measured by ``tests/test_render.py`` (segmentation
+runs on the host - in a child process that owns every GL context (``brainvla_jax._gl_server``: Mesa's LLVM
+in the main process crashed a later ``import torch``/triton) - so nothing else in the rollout changes. With
+``offsamples=0`` (set in the server's copy of the model) its pixels match the ray caster's to the parity measured by ``tests/test_render.py`` (segmentation
 agreement ≥ 0.999, mean |ΔRGB| ≈ 0.02-0.06/255). On a GPU the ray caster stays the default: a host callback
 inside a GPU rollout would be a device->host round trip per query.
 
@@ -17,12 +18,12 @@ module when JAX's default backend is the CPU and a headless GL context can be ma
 from __future__ import annotations
 
 import atexit
-import concurrent.futures
-import copy
 import functools
 import hashlib
 import os
-import queue
+import pickle
+import subprocess
+import sys
 import threading
 
 import jax
@@ -30,36 +31,50 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from brainvla_jax import _gl_server
+
 BACKENDS = ("auto", "jax", "mujoco")
 
-_MODELS: dict[str, mujoco.MjModel] = {}  # key -> host copy of the model (offsamples = 0)
-_RENDERERS: dict = {}  # (key, H, W) -> (MjModel, MjData, Renderer), used only on the GL thread
-# Every GL call runs on this one thread: XLA invokes host callbacks on its own worker threads, and an EGL
-# context made current on one of those crashed the process when XLA resumed (measured, Mesa llvmpipe).
-_JOBS: queue.Queue = queue.Queue()
+_MODELS: dict[str, bytes] = {}  # key -> pickled MjModel, sent to the GL server with the first frame
+_SENT: set = set()  # keys the running server already holds
 
 
-def _gl_worker():
-    while True:
-        fn, args, done = _JOBS.get()
-        try:
-            done.set_result(fn(*args))
-        except BaseException as e:  # noqa: BLE001 - handed back to the caller
-            done.set_exception(e)
+class _Server:
+    """The GL child process (``brainvla_jax._gl_server``), started on first use, one per process. Calls are
+    serialised by a lock: XLA may run host callbacks on several of its threads."""
+
+    def __init__(self):
+        self.proc = None
+        self.lock = threading.Lock()
+
+    def call(self, *req):
+        with self.lock:
+            if self.proc is None or self.proc.poll() is not None:
+                self.proc = subprocess.Popen([sys.executable, "-m", "brainvla_jax._gl_server"],
+                                             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+                _SENT.clear()
+                atexit.register(self.close)
+            try:
+                _gl_server._write(self.proc.stdin, req)
+                out = _gl_server._read(self.proc.stdout)
+            except (BrokenPipeError, OSError) as e:
+                out = ("error", f"{type(e).__name__}: {e}")
+            if out is None:
+                out = ("error", f"the GL server exited (code {self.proc.poll()}); see its messages above")
+        if isinstance(out, tuple) and len(out) == 2 and out[0] == "error":
+            raise RuntimeError(f"MuJoCo OpenGL renderer (brainvla_jax._gl_server): {out[1]}")
+        return out
+
+    def close(self):
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
 
 
-def _on_gl_thread(fn, *args):
-    """Run ``fn(*args)`` on the GL thread (a daemon, so it is still alive for the exit handler) and wait."""
-    global _GL_THREAD
-    if _GL_THREAD is None:
-        _GL_THREAD = threading.Thread(target=_gl_worker, name="brainvla-gl", daemon=True)
-        _GL_THREAD.start()
-    done: concurrent.futures.Future = concurrent.futures.Future()
-    _JOBS.put((fn, args, done))
-    return done.result()
-
-
-_GL_THREAD: threading.Thread | None = None
+_SERVER = _Server()
 
 
 def default_backend() -> str:
@@ -72,14 +87,11 @@ def default_backend() -> str:
 
 @functools.lru_cache(maxsize=1)
 def gl_status() -> tuple[bool, str]:
-    """(True, "") when a headless ``mujoco.Renderer`` can be created here, else (False, reason)."""
+    """(True, "") when the GL server can create a headless ``mujoco.Renderer``, else (False, reason)."""
     try:
-        m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='0.1'/></worldbody></mujoco>")
-        r = mujoco.Renderer(m, 8, 8)
-        r.close()
-        return True, ""
-    except Exception as e:  # noqa: BLE001 - any failure means "no GL here"; the reason is reported
-        return False, f"{type(e).__name__}: {e} (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r})"
+        return tuple(_SERVER.call("probe"))
+    except RuntimeError as e:
+        return False, str(e)
 
 
 def resolve(backend: str) -> str:
@@ -95,70 +107,25 @@ def resolve(backend: str) -> str:
 
 
 def register(mj_model: mujoco.MjModel) -> str:
-    """Keep a host copy of ``mj_model`` (multisampling off) and return its content key."""
+    """Keep ``mj_model`` for the GL server (multisampling is turned off there) and return its content key."""
     buf = np.empty(mujoco.mj_sizeModel(mj_model), np.uint8)
     mujoco.mj_saveModel(mj_model, None, buf)
     key = hashlib.sha1(buf.tobytes()).hexdigest()[:16]
-    if key not in _MODELS:
-        host = copy.copy(mj_model)
-        host.vis.quality.offsamples = 0
-        _MODELS[key] = host
+    _MODELS.setdefault(key, pickle.dumps(mj_model))
     return key
 
 
-def _renderer(key: str, height: int, width: int):
-    k = (key, height, width)
-    if k not in _RENDERERS:
-        m = _MODELS[key]
-        d = mujoco.MjData(m)
-        mujoco.mj_forward(m, d)  # fixed world lights: their poses once (render.py rejects moving lights)
-        first = not _RENDERERS
-        _RENDERERS[k] = (m, d, mujoco.Renderer(m, height, width))
-        if first:  # registered after mujoco's EGL module, so it runs before that module's own exit handler
-            atexit.register(_close_all)
-    return _RENDERERS[k]
-
-
-def _close_all():
-    """At exit: free the GL contexts on the thread that owns them (Renderer.__del__ elsewhere complains)."""
-    def close():
-        for _, _, r in _RENDERERS.values():
-            r.close()
-        _RENDERERS.clear()
-
-    if _RENDERERS:
-        _on_gl_thread(close)
-
-
-def _host_render(*args):
-    """The callback: hands the batch to the GL thread and waits for its frames."""
-    return _on_gl_thread(_draw, *args)
-
-
-def _draw(key, height, width, cam_id, want_seg, geom_xpos, geom_xmat, cam_xpos, cam_xmat):
-    m, d, r = _renderer(key, height, width)
+def _host_render(key, height, width, cam_id, want_seg, geom_xpos, geom_xmat, cam_xpos, cam_xmat):
+    """The callback: one request to the GL server for the whole (flattened) batch."""
     lead = cam_xpos.shape[:-1]
-    gp = np.asarray(geom_xpos, np.float64).reshape((-1, m.ngeom, 3))
-    gm = np.asarray(geom_xmat, np.float64).reshape((-1, m.ngeom, 9))
-    cp = np.asarray(cam_xpos, np.float64).reshape((-1, 3))
-    cm = np.asarray(cam_xmat, np.float64).reshape((-1, 9))
-    if want_seg:
-        r.enable_segmentation_rendering()
-    else:
-        r.disable_segmentation_rendering()
-    shape, dtype = ((height, width), np.int32) if want_seg else ((height, width, 3), np.uint8)
-    out = np.empty((gp.shape[0],) + shape, dtype)
-    for b in range(gp.shape[0]):
-        d.geom_xpos[:] = gp[b]
-        d.geom_xmat[:] = gm[b]
-        d.cam_xpos[cam_id] = cp[b]
-        d.cam_xmat[cam_id] = cm[b]
-        r.update_scene(d, camera=cam_id)
-        img = r.render()
-        if want_seg:
-            out[b] = np.where(img[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), img[..., 0], -1)
-        else:
-            out[b] = img
+    ngeom = geom_xpos.shape[-2]
+    model = None if key in _SENT else _MODELS[key]
+    out = _SERVER.call("draw", key, model, height, width, cam_id, want_seg,
+                       np.asarray(geom_xpos, np.float64).reshape((-1, ngeom, 3)),
+                       np.asarray(geom_xmat, np.float64).reshape((-1, ngeom, 9)),
+                       np.asarray(cam_xpos, np.float64).reshape((-1, 3)),
+                       np.asarray(cam_xmat, np.float64).reshape((-1, 9)))
+    _SENT.add(key)
     return out.reshape(lead + out.shape[1:])
 
 
