@@ -91,3 +91,18 @@ def test_mujoco_backend_without_gl_says_how_to_fix(monkeypatch):
     with pytest.raises(ValueError, match="MUJOCO_GL=egl"):
         gl_backend.resolve("mujoco")
     assert gl_backend.resolve("auto") == "jax"  # falls back to the ray caster, never fails
+
+
+def test_batch_split_across_gl_processes_keeps_order(monkeypatch):
+    """Frames drawn by 3 GL processes (uneven split of 5 worlds) are the frames one process draws, in order."""
+    _need_gl()
+    m, q = _states("d1", 5, seed=11)
+    rp = R.make_render_params(m, "front", 48, 48, backend="mujoco")
+    monkeypatch.setenv("BRAINVLA_GL_PROCS", "1")
+    one, _ = _frames(m, rp, q)
+    monkeypatch.setenv("BRAINVLA_GL_PROCS", "3")
+    three, _ = _frames(m, rp, q)
+    np.testing.assert_array_equal(one, three)
+    monkeypatch.setenv("BRAINVLA_GL_PROCS", "0")
+    with pytest.raises(ValueError, match="BRAINVLA_GL_PROCS='0'"):
+        R.make_render_params(m, "front", 48, 48, backend="mujoco")

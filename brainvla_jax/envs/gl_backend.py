@@ -18,6 +18,7 @@ module when JAX's default backend is the CPU and a headless GL context can be ma
 from __future__ import annotations
 
 import atexit
+import concurrent.futures
 import functools
 import hashlib
 import os
@@ -35,25 +36,28 @@ from brainvla_jax import _gl_server
 
 BACKENDS = ("auto", "jax", "mujoco")
 
-_MODELS: dict[str, bytes] = {}  # key -> pickled MjModel, sent to the GL server with the first frame
-_SENT: set = set()  # keys the running server already holds
+_MODELS: dict[str, bytes] = {}  # key -> pickled MjModel, sent to each GL server with its first frame
 
 
 class _Server:
-    """The GL child process (``brainvla_jax._gl_server``), started on first use, one per process. Calls are
-    serialised by a lock: XLA may run host callbacks on several of its threads."""
+    """One GL child process (``brainvla_jax._gl_server``), started on first use. Calls are serialised by a
+    lock: XLA may run host callbacks on several of its threads."""
 
     def __init__(self):
         self.proc = None
+        self.sent: set = set()  # model keys this process already holds
         self.lock = threading.Lock()
 
-    def call(self, *req):
+    def call(self, *req, key: str | None = None):
+        """Send one request and wait for the reply; ``key``: a model the request needs (sent once)."""
         with self.lock:
             if self.proc is None or self.proc.poll() is not None:
                 self.proc = subprocess.Popen([sys.executable, "-m", "brainvla_jax._gl_server"],
                                              stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-                _SENT.clear()
+                self.sent = set()
                 atexit.register(self.close)
+            if key is not None:  # ("draw", key, model_or_None, ...)
+                req = req[:2] + (None if key in self.sent else _MODELS[key],) + req[2:]
             try:
                 _gl_server._write(self.proc.stdin, req)
                 out = _gl_server._read(self.proc.stdout)
@@ -61,6 +65,8 @@ class _Server:
                 out = ("error", f"{type(e).__name__}: {e}")
             if out is None:
                 out = ("error", f"the GL server exited (code {self.proc.poll()}); see its messages above")
+            elif key is not None:
+                self.sent.add(key)
         if isinstance(out, tuple) and len(out) == 2 and out[0] == "error":
             raise RuntimeError(f"MuJoCo OpenGL renderer (brainvla_jax._gl_server): {out[1]}")
         return out
@@ -74,7 +80,27 @@ class _Server:
                 self.proc.kill()
 
 
-_SERVER = _Server()
+def _n_servers() -> int:
+    """GL processes a batch is split across: ``BRAINVLA_GL_PROCS``, default one per CPU core up to 4 (Mesa's
+    rasteriser is partly serial: two processes drew 1.4x the frames of one on 2 cores, env_bench)."""
+    v = os.environ.get("BRAINVLA_GL_PROCS", "")
+    n = int(v) if v.strip() else min(4, os.cpu_count() or 1)
+    if n < 1:
+        raise ValueError(f"BRAINVLA_GL_PROCS={v!r}: expected a positive number of GL processes")
+    return n
+
+
+_SERVERS: list[_Server] = []
+_POOL: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _servers(n: int) -> list[_Server]:
+    global _POOL
+    while len(_SERVERS) < n:
+        _SERVERS.append(_Server())
+    if n > 1 and _POOL is None:
+        _POOL = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="brainvla-gl")
+    return _SERVERS[:n]
 
 
 def default_backend() -> str:
@@ -89,7 +115,7 @@ def default_backend() -> str:
 def gl_status() -> tuple[bool, str]:
     """(True, "") when the GL server can create a headless ``mujoco.Renderer``, else (False, reason)."""
     try:
-        return tuple(_SERVER.call("probe"))
+        return tuple(_servers(1)[0].call("probe"))
     except RuntimeError as e:
         return False, str(e)
 
@@ -111,21 +137,30 @@ def register(mj_model: mujoco.MjModel) -> str:
     buf = np.empty(mujoco.mj_sizeModel(mj_model), np.uint8)
     mujoco.mj_saveModel(mj_model, None, buf)
     key = hashlib.sha1(buf.tobytes()).hexdigest()[:16]
+    _n_servers()  # a bad BRAINVLA_GL_PROCS fails here, on the host, not inside a jitted callback
     _MODELS.setdefault(key, pickle.dumps(mj_model))
     return key
 
 
 def _host_render(key, height, width, cam_id, want_seg, geom_xpos, geom_xmat, cam_xpos, cam_xmat):
-    """The callback: one request to the GL server for the whole (flattened) batch."""
+    """The callback: the (flattened) batch split across the GL processes, drawn concurrently."""
     lead = cam_xpos.shape[:-1]
     ngeom = geom_xpos.shape[-2]
-    model = None if key in _SENT else _MODELS[key]
-    out = _SERVER.call("draw", key, model, height, width, cam_id, want_seg,
-                       np.asarray(geom_xpos, np.float64).reshape((-1, ngeom, 3)),
-                       np.asarray(geom_xmat, np.float64).reshape((-1, ngeom, 9)),
-                       np.asarray(cam_xpos, np.float64).reshape((-1, 3)),
-                       np.asarray(cam_xmat, np.float64).reshape((-1, 9)))
-    _SENT.add(key)
+    arrays = (np.asarray(geom_xpos, np.float64).reshape((-1, ngeom, 3)),
+              np.asarray(geom_xmat, np.float64).reshape((-1, ngeom, 9)),
+              np.asarray(cam_xpos, np.float64).reshape((-1, 3)),
+              np.asarray(cam_xmat, np.float64).reshape((-1, 9)))
+    B = arrays[0].shape[0]
+    servers = _servers(max(1, min(_n_servers(), B)))
+    parts = np.array_split(np.arange(B), len(servers))
+
+    def draw(srv, ix):
+        return srv.call("draw", key, height, width, cam_id, want_seg, *(a[ix] for a in arrays), key=key)
+
+    if len(servers) == 1:
+        out = draw(servers[0], parts[0])
+    else:
+        out = np.concatenate(list(_POOL.map(draw, servers, parts)), 0)
     return out.reshape(lead + out.shape[1:])
 
 
