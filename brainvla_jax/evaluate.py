@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from brainvla_jax import metrics
+from brainvla_jax import metrics, outputs
 from brainvla_jax.data import instructions as instr
 
 D1_MEAS = ("d_item", "d_target", "roll", "pinch", "scoop", "thumb")
@@ -167,8 +167,7 @@ def fmt_pm(m: float, s: float) -> str:
 
 def write_table(rows: list[dict], out_dir: Path, name: str, title: str = "") -> tuple[Path, Path]:
     """Write rows as Markdown and CSV (R² and SR as mean±std over test sessions, plus pooled SR)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = Path(out_dir)  # created by outputs (a clean error if it cannot be)
     cols = ["method", "dataset", "R2", "SR", "SR_pooled", "n_scored", "n_sessions"]
     lines = [f"# {title}" if title else "", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     csv = [",".join(["method", "dataset", "r2_mean", "r2_std", "sr_mean", "sr_std", "sr_pooled", "n_scored",
@@ -180,11 +179,13 @@ def write_table(rows: list[dict], out_dir: Path, name: str, title: str = "") -> 
                                                 "sr_pooled", "n_scored", "n_sessions"]))
     md = out_dir / f"{name}.md"
     cs = out_dir / f"{name}.csv"
-    md.write_text("\n".join(lines).lstrip() + "\n")
-    cs.write_text("\n".join(csv) + "\n")
+    outputs.write_text(md, "\n".join(lines).lstrip() + "\n", "report table")
+    outputs.write_text(cs, "\n".join(csv) + "\n", "report table")
     return md, cs
 
 
 def save_json(obj, path: Path):
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(_jsonable(obj), indent=1))
+    """Write ``obj`` as JSON through :mod:`brainvla_jax.outputs` (atomic, locked; a clean error on a full
+    disk). Serialised before anything is written, so an unserialisable object leaves the old file."""
+    text = json.dumps(_jsonable(obj), indent=1)
+    outputs.write_text(path, text, "report")

@@ -30,6 +30,8 @@ from typing import Iterator, Mapping
 
 #: Locks held by this process (path -> fd), so nested writers of one output (build -> write_store) share it.
 _HELD: dict[str, int] = {}
+#: Directory locks held by this process (see :func:`hold_dir`).
+_HELD_DIRS: dict[str, int] = {}
 
 _OS_HINTS = {
     errno.ENOSPC: "no space left on the device; free some space or pick another output folder",
@@ -110,6 +112,56 @@ def exclusive(path: str | os.PathLike, what: str = "output") -> Iterator[None]:
             _release(path, fd)
 
 
+def hold_dir(directory: str | os.PathLike, what: str = "run directory") -> None:
+    """Lock the directory itself (its inode, no lock file) for the rest of this process: a second process
+    holding it fails at once; a killed holder leaves nothing behind (the OS drops the lock with the process)."""
+    d = Path(os.path.abspath(os.fspath(directory)))
+    key = str(d)
+    if key in _HELD_DIRS:
+        return
+    try:
+        fd = os.open(d, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError as e:
+        raise ValueError(os_error_message(d, e, "open the directory")) from e
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise ValueError(f"another process is writing the {what} {d} (it holds the directory's lock); wait for it "
+                         "to finish or pick another output path.") from None
+    _HELD_DIRS[key] = fd
+
+
+def remove_stale_locks(directory: str | os.PathLike) -> list[Path]:
+    """Delete the hidden ``.<name>.lock`` files in ``directory`` that no live process holds (left by a killed
+    writer; the OS released their locks already). A lock some process holds is left alone."""
+    out: list[Path] = []
+    d = Path(os.path.abspath(os.fspath(directory)))
+    if not d.is_dir():
+        return out
+    for lp in sorted(d.glob(".*.lock")):
+        if str(lp.parent / lp.name[1:-len(".lock")]) in _HELD:
+            continue
+        try:
+            fd = os.open(lp, os.O_RDWR)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue  # held by a live writer
+        try:  # unlink only the file we locked (a racing acquirer re-checks the inode and retries)
+            if os.stat(lp).st_ino == os.fstat(fd).st_ino:
+                os.unlink(lp)
+                out.append(lp)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+    return out
+
+
 def hold(path: str | os.PathLike, what: str = "output") -> None:
     """Take the write lock of ``path`` for the rest of this process (released by the OS when it exits):
     a training run holds its run directory so a second run into it fails at once."""
@@ -120,6 +172,26 @@ def hold(path: str | os.PathLike, what: str = "output") -> None:
 def _release_all() -> None:
     for key, fd in list(_HELD.items()):
         _release(Path(key), fd)
+
+
+def _fsync_tree(p: Path) -> None:
+    """fsync a written file, or every file and folder inside a written directory (a checkpoint), so that
+    the rename that publishes it never points at data still in the page cache."""
+    if p.is_symlink() or not p.exists():
+        return
+    if p.is_file():
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        return
+    for root, dirs, files in os.walk(p):
+        for name in files:
+            q = Path(root) / name
+            if not q.is_symlink():
+                _fsync_tree(q)
+        _fsync_dir(Path(root))
 
 
 def _fsync_dir(d: Path) -> None:
@@ -142,23 +214,24 @@ def is_temp_name(name: str) -> bool:
 
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, what: str = "output", lock: bool = True) -> Iterator[Path]:
-    """Yield a temporary path to write; on success it is fsync-ed and renamed over ``path``.
+    """Yield a temporary path to write; on success it is fsync-ed (a directory: every file in it) and renamed
+    over ``path``.
 
     On any exception the temporary is removed and ``path`` is untouched; OSErrors (disk full, read-only,
     permissions) are re-raised as a ValueError naming ``path`` with the fix.
     """
     path = Path(path)
+    if not lock:  # (the lock creates the folder otherwise)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ValueError(os_error_message(path.parent, e, "create the folder")) from e
     ctx = exclusive(path, what) if lock else contextlib.nullcontext()
     with ctx:
         tmp = temp_name(path)
         try:
             yield tmp
-            if tmp.is_file():
-                fd = os.open(tmp, os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
+            _fsync_tree(tmp)
             os.replace(tmp, path)
             _fsync_dir(path.parent)
         except OSError as e:
@@ -194,6 +267,35 @@ def write_json(path: str | os.PathLike, obj, what: str = "output", lock: bool = 
     return write_text(path, json.dumps(obj, indent=indent), what, lock)
 
 
+def save_figure(fig, path: str | os.PathLike, what: str = "plot", lock: bool = True, **kw) -> Path:
+    """``fig.savefig`` through :func:`atomic_write` (the format from ``path``'s suffix)."""
+    path = Path(path)
+    with atomic_write(path, what, lock) as tmp:
+        fig.savefig(tmp, format=kw.pop("format", path.suffix.lstrip(".") or "png"), **kw)
+    return path
+
+
+def write_image(path: str | os.PathLike, image, what: str = "image", lock: bool = True, **kw) -> Path:
+    """One image (``imageio.v2.imwrite``), or a list of frames (``mimsave``: GIF/MP4), written atomically.
+
+    imageio (and ffmpeg) choose the format from the file's suffix, so the frames go to the temporary's name
+    plus ``path``'s suffix, renamed onto the temporary, then published as usual."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    with atomic_write(path, what, lock) as tmp:
+        inner = tmp.with_name(tmp.name + path.suffix)
+        try:
+            if isinstance(image, (list, tuple)):
+                imageio.mimsave(inner, list(image), **kw)
+            else:
+                imageio.imwrite(inner, image, **kw)
+            os.replace(inner, tmp)
+        finally:
+            _remove(inner)
+    return path
+
+
 def merge_json(path: str | os.PathLike, entries: Mapping, what: str = "sidecar", force: bool = False) -> dict:
     """Add/replace the top-level ``entries`` of the JSON object at ``path``, keeping every other entry.
 
@@ -221,16 +323,17 @@ def merge_json(path: str | os.PathLike, entries: Mapping, what: str = "sidecar",
     return cur
 
 
-def remove_temporaries(directory: str | os.PathLike, name: str) -> list[Path]:
-    """Delete leftover temporaries of ``name`` in ``directory`` whose writer process is gone."""
+def remove_temporaries(directory: str | os.PathLike, name: str | None = None) -> list[Path]:
+    """Delete leftover temporaries of ``name`` (None: of any output) in ``directory`` whose writer process
+    is gone (``.<name>.<pid>.<random>.tmp``, files or checkpoint folders)."""
     out = []
     d = Path(directory)
     if not d.is_dir():
         return out
-    for p in d.glob(f".{name}.*.tmp"):
-        parts = p.name[len(name) + 2:].split(".")
+    for p in d.glob(f".{name}.*.tmp" if name is not None else ".*.tmp"):
+        parts = p.name.split(".")
         try:
-            pid = int(parts[0])
+            pid = int(parts[-3])
         except (ValueError, IndexError):
             continue
         if pid != os.getpid() and not _alive(pid):

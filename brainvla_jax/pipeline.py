@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from brainvla_jax import outputs
 from brainvla_jax.data.episodes import EpisodeStore
 
 
@@ -725,7 +726,7 @@ def rollout_report(cfg, store_path, policy_dir, encoder_dir, out, split="test", 
         full[name] = r
         evaluate.save_json(r.to_json(), out / f"rollout_{name.replace('+', '_')}.json")
     evaluate.write_table(rows, out, "rollout", title=f"Causal rollouts on {store.dataset} {split} sessions")
-    (out / "timing.json").write_text(json.dumps(dict(seconds=elapsed, episodes=len(eps) * len(mods)), indent=1))
+    outputs.write_json(out / "timing.json", dict(seconds=elapsed, episodes=len(eps) * len(mods)), "report")
     try:
         plot_report(store, full, results, out)
         if videos:
@@ -755,7 +756,7 @@ def plot_report(store: EpisodeStore, scored: dict, results: dict, out: Path):
     ax.legend(fontsize=7)
     ax.set_title("per-dimension R² (test sessions)")
     fig.tight_layout()
-    fig.savefig(out / "per_dimension_r2.png", dpi=120)
+    outputs.save_figure(fig, out / "per_dimension_r2.png", dpi=120)
     plt.close(fig)
     if store.dataset == "h1":
         fig, ax = plt.subplots(figsize=(7, 3))
@@ -769,7 +770,7 @@ def plot_report(store: EpisodeStore, scored: dict, results: dict, out: Path):
         ax.legend(fontsize=7)
         ax.set_title("per-task success rate")
         fig.tight_layout()
-        fig.savefig(out / "task_level_sr.png", dpi=120)
+        outputs.save_figure(fig, out / "task_level_sr.png", dpi=120)
         plt.close(fig)
     episodes, o = results.get("full", next(iter(results.values())))
     e = episodes[0]
@@ -783,15 +784,13 @@ def plot_report(store: EpisodeStore, scored: dict, results: dict, out: Path):
         a.set_title(names[d], fontsize=8)
     np.atleast_1d(axs)[0].legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(out / "trajectory_example.png", dpi=110)
+    outputs.save_figure(fig, out / "trajectory_example.png", dpi=110)
     plt.close(fig)
 
 
 def save_videos(store: EpisodeStore, result, out: Path, n: int = 2, stride: int = 8, env=None):
     """GIF + frame strip of the first ``n`` rolled-out episodes, re-simulated from the predicted actions
     (the env is deterministic, so this reproduces the rollout's states exactly) and rendered."""
-    import imageio.v2 as imageio
-
     from brainvla_jax.data import episodes as E
     from brainvla_jax.data.samples import FrameRenderer
 
@@ -807,17 +806,15 @@ def save_videos(store: EpisodeStore, result, out: Path, n: int = 2, stride: int 
         idx = np.arange(0, L, stride)
         imgs = np.asarray(frames(rep["qpos"][idx], rep["mocap_pos"][idx]))
         gif = out / f"rollout_{e['session']}_trial{int(e['trial'])}.gif"
-        imageio.mimsave(gif, list(imgs), duration=0.16)
+        outputs.write_image(gif, list(imgs), "video", duration=0.16)
         strip = np.concatenate(list(imgs[:: max(1, len(imgs) // 8)][:8]), axis=1)
-        imageio.imwrite(gif.with_suffix(".png"), strip)
+        outputs.write_image(gif.with_suffix(".png"), strip)
         paths += [gif, gif.with_suffix(".png")]
     return paths
 
 
 def render_episode(store_path, session, episode, out, camera="front"):
     """`brainvla render`: GT replay of one episode as a GIF/MP4 plus a frame strip PNG."""
-    import imageio.v2 as imageio
-
     from brainvla_jax.data.samples import FrameRenderer
 
     store = EpisodeStore(store_path)
@@ -833,37 +830,40 @@ def render_episode(store_path, session, episode, out, camera="front"):
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix == ".mp4":
         try:
-            imageio.mimsave(out, list(imgs), fps=25)
+            outputs.write_image(out, list(imgs), "video", fps=25)
+        except ValueError:
+            raise
         except Exception as exc:
             raise ValueError(f"could not write {out} ({exc}); install imageio-ffmpeg or use a .gif path") from exc
     else:
-        imageio.mimsave(out, list(imgs), duration=0.08)
+        outputs.write_image(out, list(imgs), "video", duration=0.08)
     strip = np.concatenate(list(imgs[:: max(1, len(imgs) // 8)][:8]), axis=1)
     png = out.with_suffix(".png")
-    imageio.imwrite(png, strip)
+    outputs.write_image(png, strip)
     store.close()
     return [out, png]
 
 
 def export_frames(store_path, out_dir, max_frames=64):
-    """`brainvla build --export-frames`: PNG frames per episode (for inspection or RLDS-style export)."""
-    import imageio.v2 as imageio
+    """`brainvla build --export-frames`: PNG frames per episode (for inspection or RLDS-style export).
 
+    Each frame is written atomically (outputs.write_image) under one lock on ``out_dir``, so a second export
+    into the same folder fails at once and a kill or full disk never leaves a half-written PNG."""
     from brainvla_jax.data.samples import FrameRenderer
 
-    store = EpisodeStore(store_path)
-    fr = FrameRenderer(StoreEnv.for_store(store), crop=True)
     out_dir = Path(out_dir)
+    store = EpisodeStore(store_path)
     n = 0
-    for k in range(len(store)):
-        e = store.episode(k)
-        idx = np.linspace(0, int(e["length"]) - 1, min(max_frames, int(e["length"]))).astype(int)
-        imgs = np.asarray(fr(e["qpos"][idx], e["mocap_pos"][idx]))
-        d = out_dir / e["session"] / f"episode_{k:05d}"
-        d.mkdir(parents=True, exist_ok=True)
-        for j, im in zip(idx, imgs):
-            imageio.imwrite(d / f"bin_{j:05d}.png", im)
-            n += 1
+    with outputs.exclusive(out_dir, "frame export"):
+        fr = FrameRenderer(StoreEnv.for_store(store), crop=True)
+        for k in range(len(store)):
+            e = store.episode(k)
+            idx = np.linspace(0, int(e["length"]) - 1, min(max_frames, int(e["length"]))).astype(int)
+            imgs = np.asarray(fr(e["qpos"][idx], e["mocap_pos"][idx]))
+            d = out_dir / e["session"] / f"episode_{k:05d}"
+            for j, im in zip(idx, imgs):
+                outputs.write_image(d / f"bin_{j:05d}.png", im, "frame", lock=False)
+                n += 1
     store.close()
     return n
 
@@ -958,5 +958,5 @@ def plot_table1(rows: list[dict], path: Path):
             ax.set_title(f"{ds} {lab}")
             ax.axhline(0, color="k", lw=0.5)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.save_figure(fig, path, dpi=120)
     plt.close(fig)

@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import json
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -614,7 +613,6 @@ def write_session_nwb(path: str | Path, s: SessionData) -> Path:
     from pynwb.behavior import BehavioralTimeSeries
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     nwb = _nwbfile(s)
     if s.dataset == "h1":
         desc = ",".join(H1_DIMS)
@@ -657,9 +655,13 @@ def write_session_nwb(path: str | Path, s: SessionData) -> Path:
         obs = [[float(ts[0]), float(ts[-1] + BIN)]]
         for i, st in enumerate(s.spike_times):
             nwb.add_unit(spike_times=st, electrodes=[i], obs_intervals=obs)
-    with warnings.catch_warnings():
+    from brainvla_jax import outputs
+
+    # a unique temporary name beside the file, renamed when complete: a kill or a full disk never leaves a
+    # half-written .nwb that discover() would pick up
+    with outputs.atomic_write(path, "NWB file") as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        with NWBHDF5IO(str(path), "w") as io:
+        with NWBHDF5IO(str(tmp), "w") as io:
             io.write(nwb)
     return path
 
@@ -669,9 +671,11 @@ def _write_groundtruth(nwb_path: Path, s: SessionData, save_rates: bool) -> None
     arrays = {k: np.asarray(v) for k, v in s.params.items()}
     if save_rates:
         arrays["rates_hz"] = s.rates
-    np.savez(f"{stem}.groundtruth.npz", **arrays)
-    with open(f"{stem}.groundtruth.json", "w") as fh:
-        json.dump(s.info, fh, indent=1)
+    from brainvla_jax import outputs
+
+    with outputs.atomic_write(f"{stem}.groundtruth.npz", "ground truth") as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)  # (a file object: np.savez would append .npz to the temporary's name)
+    outputs.write_json(f"{stem}.groundtruth.json", s.info, "ground truth")
 
 
 def groundtruth_paths(nwb_path: str | Path) -> tuple[Path, Path]:
@@ -721,9 +725,9 @@ def write_synthetic(root: str | Path, preset: str | SynthConfig = "tiny", datase
         out[d].extend(minival[d])
     manifest = {"preset": dataclasses.asdict(cfg), "seed": int(seed),
                 "files": {d: [str(p.relative_to(root)) for p in out[d]] for d in ds}}
-    root.mkdir(parents=True, exist_ok=True)
-    with open(root / "brainvla_synthetic.json", "w") as fh:
-        json.dump(manifest, fh, indent=1)
+    from brainvla_jax import outputs
+
+    outputs.write_json(root / "brainvla_synthetic.json", manifest, "synthetic manifest")
     return out
 
 

@@ -137,7 +137,9 @@ def prepare_run_dir(out: str | os.PathLike, fp: dict, *, resume: bool, force: bo
         raise ValueError(outputs.os_error_message(out, e, "create the run directory")) from e
     run_id = digest(fp)
     rec_path = out / RUN_FILE
-    outputs.hold(rec_path, "run directory")
+    outputs.hold_dir(out, "run directory")  # no lock file: a killed run leaves nothing behind
+    # what a killed run (or an older version's run.json lock) left: lock files no one holds, dead temporaries
+    stale = outputs.remove_stale_locks(out) + outputs.remove_temporaries(out)
     found = _present(out, artifacts)
     prev = None
     if rec_path.exists():
@@ -150,6 +152,8 @@ def prepare_run_dir(out: str | os.PathLike, fp: dict, *, resume: bool, force: bo
                                  "another --out, or pass --force to discard its checkpoints and start over.") from None
             prev = None
     rd = RunDir(out, run_id, fp, resume)
+    if stale:
+        rd.report(f"removed {len(stale)} leftover(s) of a killed run: {', '.join(p.name for p in stale[:3])}")
     if prev is None:
         if found and not force:
             names = ", ".join(p.name for p in found[:3])

@@ -223,7 +223,7 @@ def test_preset_dataset_must_match_the_store(debug_stores, tmp_path, cmd):
 def test_a_run_directory_in_use_is_refused(policy_run, tmp_path):
     d = _copy_run(policy_run, tmp_path)
     holder = popen_py(f"from brainvla_jax import outputs; import time\n"
-                      f"outputs.hold({str(d / 'run.json')!r}, 'run directory'); print('held', flush=True); time.sleep(60)")
+                      f"outputs.hold_dir({str(d)!r}, 'run directory'); print('held', flush=True); time.sleep(60)")
     try:
         assert holder.stdout.readline().strip() == "held"
         r = invoke("train-policy", "--store", policy_run["store"], "--out", d, "--preset", "debug-d2", "--resume")
