@@ -96,6 +96,7 @@ class Recording:
     n_units: int
     dim_names: tuple[str, ...]
     unmapped_tags: dict[str, int] = field(default_factory=dict)  # tag -> number of epoch rows excluded
+    n_spikes_outside: int = 0  # spikes outside the bin range (dropped from counts; warned about above 1%)
 
     @property
     def n_bins(self) -> int:
@@ -188,6 +189,33 @@ def _strings(ds) -> list[str]:
     return [v.decode() if isinstance(v, bytes) else str(v) for v in vals]
 
 
+_KIND_NAMES = {"c": "complex numbers", "S": "byte strings", "U": "strings", "O": "objects (e.g. strings)",
+               "V": "a compound/opaque type", "M": "datetimes", "m": "timedeltas"}
+
+
+def _numeric(path: Path, fld: str, ds, what: str = "real numbers", ints: bool = False,
+             allow_bool: bool = False) -> np.ndarray:
+    """``ds[()]`` as an array, after checking that its dtype holds numbers: complex values (the imaginary part
+    would be dropped), strings, objects and compound types are a ValueError naming the field (``ints``:
+    integers only, e.g. ragged indices; a float index would be truncated)."""
+    try:
+        arr = np.asarray(ds[()])
+    except (OSError, TypeError, ValueError) as e:
+        raise _err(path, fld, what, f"data h5py cannot read ({e})", "Re-export or re-download the file.") from None
+    k = arr.dtype.kind
+    ok = "iu" if ints else "iuf"
+    if allow_bool or (not ints and k == "b"):
+        ok += "b"
+    if k not in ok:
+        found = _KIND_NAMES.get(k, f"dtype {arr.dtype}") if k not in "iufb" else f"dtype {arr.dtype}"
+        fix = ("Store the real part only (or magnitudes) as float." if k == "c" else
+               "Store the values as numbers (float64/int), not text." if k in "SUO" else
+               "Store integer offsets." if ints else "Store plain float64/int values.")
+        kinds = "integer" if ints else "int/float" + ("/bool" if "b" in ok else "")
+        raise _err(path, fld, f"{what} of a numeric dtype ({kinds})", f"{found} (dtype {arr.dtype})", fix)
+    return arr
+
+
 def _check_finite(path: Path, fld: str, arr: np.ndarray) -> None:
     bad = ~np.isfinite(arr)
     if bad.any():
@@ -238,17 +266,29 @@ def _series_times(path: Path, f, key: str, n: int) -> tuple[np.ndarray, str]:
     """Timestamps of a TimeSeries group: explicit ``timestamps`` or ``starting_time`` + k·rate (period)."""
     g = f[key]
     if "timestamps" in g:
-        ts = np.asarray(g["timestamps"][()], dtype=np.float64)
+        ts = _numeric(path, f"{key}/timestamps", g["timestamps"], "timestamps in seconds").astype(np.float64)
         if ts.shape != (n,):
             raise _err(path, f"{key}/timestamps", f"shape ({n},) matching its data", f"shape {ts.shape}")
         return ts, "timestamps"
     if "starting_time" not in g or "rate" not in g["starting_time"].attrs:
         raise _err(path, f"{key}/starting_time", "a 'starting_time' with a 'rate' attribute or 'timestamps'",
                    "neither")
-    rate = float(g["starting_time"].attrs["rate"])
-    start = float(g["starting_time"][()])
+    rate = _scalar(path, f"{key}/starting_time.rate", g["starting_time"].attrs["rate"])
+    start = _scalar(path, f"{key}/starting_time", _numeric(path, f"{key}/starting_time", g["starting_time"],
+                                                           "a start time in seconds"))
     _check_rate(path, f"{key}/starting_time.rate", rate)
+    if not np.isfinite(start):
+        raise _err(path, f"{key}/starting_time", "a finite start time in seconds", f"{start}")
     return start + np.arange(n) * rate, "rate"
+
+
+def _scalar(path: Path, fld: str, v) -> float:
+    a = np.asarray(v)
+    if a.dtype.kind not in "iuf" or a.size != 1:
+        raise _err(path, fld, "one real number", f"{a.dtype} of shape {a.shape}" if a.size != 1 else
+                   f"{_KIND_NAMES.get(a.dtype.kind, a.dtype)} ({a.reshape(-1)[0]!r})",
+                   "Store a plain float (seconds).")
+    return float(a.reshape(-1)[0])
 
 
 def _check_rate(path: Path, fld: str, rate: float) -> None:
@@ -288,25 +328,47 @@ def _read_units(path: Path, f) -> tuple[np.ndarray, np.ndarray, int]:
         raise _err(path, "units", "at least one unit", "zero units (an empty units table)")
     if "spike_times_index" not in g:
         raise _err(path, "units/spike_times_index", "the ragged index of spike_times", "nothing (missing)")
-    times = np.asarray(g["spike_times"][()], dtype=np.float64)
-    ends = np.asarray(g["spike_times_index"][()], dtype=np.int64)
+    times = _numeric(path, "units/spike_times", g["spike_times"], "spike times in seconds").astype(np.float64)
+    ends = _numeric(path, "units/spike_times_index", g["spike_times_index"], "integer end offsets",
+                    ints=True).astype(np.int64)
     if ends.shape != (n,) or (ends.size and (np.any(np.diff(ends) < 0) or ends[-1] != times.size)):
         raise _err(path, "units/spike_times_index", f"{n} non-decreasing end offsets ending at {times.size}",
                    f"shape {ends.shape}" + (f", last {ends[-1]}" if ends.size else ""))
     _check_finite(path, "units/spike_times", times)
+    if "id" in g:
+        ids = _numeric(path, "units/id", g["id"], "unique integer unit ids", ints=True)
+        uniq, cnt = np.unique(ids, return_counts=True)
+        if (cnt > 1).any():
+            dup = uniq[cnt > 1]
+            raise _err(path, "units/id", "unique unit ids (one row per unit)",
+                       f"{int((cnt[cnt > 1] - 1).sum())} duplicate(s): id {', '.join(str(int(x)) for x in dup[:5])}"
+                       f"{' ...' if dup.size > 5 else ''} appear(s) more than once",
+                       "A unit exported twice would be counted as two channels; remove the duplicate rows.")
     units = np.repeat(np.arange(n, dtype=np.int32), np.diff(np.concatenate([[0], ends])))
     order = np.argsort(times, kind="stable")
     return times[order], units[order], n
 
 
+def _mask_values(path: Path, fld: str, ds) -> np.ndarray:
+    """A boolean mask series (bool, or numbers that are all 0/1: NaN would silently read as True)."""
+    m = _numeric(path, fld, ds, "a boolean mask (bool or 0/1)", allow_bool=True)
+    if m.dtype.kind in "iuf":
+        bad = ~np.isin(m, (0, 1))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise _err(path, fld, "a boolean mask (bool or 0/1)", f"{int(bad.sum())} other value(s), the first "
+                       f"{m[i]!r} at bin {i}", "Store the mask as bool (True = evaluate).")
+    return m
+
+
 def _read_mask(path: Path, f, n: int) -> np.ndarray:
     if "acquisition/eval_mask" in f:
-        m = np.asarray(f["acquisition/eval_mask/data"][()])
+        m = _mask_values(path, "acquisition/eval_mask/data", f["acquisition/eval_mask/data"])
         if m.shape != (n,):
             raise _err(path, "acquisition/eval_mask", f"shape ({n},) like the kinematics", f"shape {m.shape}")
         return m.astype(bool)
     if "acquisition/Blacklist" in f:  # older files: Blacklist = True means ignore
-        m = np.asarray(f["acquisition/Blacklist/data"][()])
+        m = _mask_values(path, "acquisition/Blacklist/data", f["acquisition/Blacklist/data"])
         if m.shape != (n,):
             raise _err(path, "acquisition/Blacklist", f"shape ({n},) like the kinematics", f"shape {m.shape}")
         return ~m.astype(bool)
@@ -337,8 +399,10 @@ def _read_h1(path: Path, f, tag_map) -> dict:
     fix = "Is this a FALCON H1 file as DANDI 000954 ships it?"
     vel_g = _get(path, f, "acquisition/OpenLoopKinematicsVelocity", "a (T, 7) TimeSeries", fix)
     pos_g = _get(path, f, "acquisition/OpenLoopKinematics", "a (T, 7) TimeSeries", fix)
-    vel = np.asarray(_get(path, f, "acquisition/OpenLoopKinematicsVelocity/data", "a (T, 7) array")[()])
-    pos = np.asarray(_get(path, f, "acquisition/OpenLoopKinematics/data", "a (T, 7) array")[()])
+    vel = _numeric(path, "acquisition/OpenLoopKinematicsVelocity/data",
+                   _get(path, f, "acquisition/OpenLoopKinematicsVelocity/data", "a (T, 7) array"), "a (T, 7) array")
+    pos = _numeric(path, "acquisition/OpenLoopKinematics/data",
+                   _get(path, f, "acquisition/OpenLoopKinematics/data", "a (T, 7) array"), "a (T, 7) array")
     if vel.ndim != 2 or vel.shape[1] != 7:
         raise _err(path, "acquisition/OpenLoopKinematicsVelocity", "shape (T, 7) (tx,ty,tz,rx,g1,g2,g3)",
                    f"shape {vel.shape}")
@@ -367,7 +431,8 @@ def _read_h1(path: Path, f, tag_map) -> dict:
             stacklevel=3,
         )
     _get(path, f, "acquisition/TrialNum", "a (T,) TimeSeries of 1-indexed trial numbers", fix)
-    trial_num = np.asarray(_get(path, f, "acquisition/TrialNum/data", "a (T,) array")[()], dtype=np.float64)
+    trial_num = _numeric(path, "acquisition/TrialNum/data", _get(path, f, "acquisition/TrialNum/data", "a (T,) array"),
+                         "1-indexed trial numbers").astype(np.float64)
     if trial_num.shape != (n,):
         raise _err(path, "acquisition/TrialNum", f"shape ({n},) like the kinematics", f"shape {trial_num.shape}")
     mask = _read_mask(path, f, n)
@@ -405,11 +470,18 @@ def _read_epochs(path: Path, f, ts, trial_index, trial_stop, tag_map):
         if col not in g:
             raise _err(path, f"intervals/epochs/{col}", "an epochs table with start_time, stop_time and tags",
                        f"columns {sorted(g.keys())}")
-    start = np.asarray(g["start_time"][()], dtype=np.float64)
-    stop = np.asarray(g["stop_time"][()], dtype=np.float64)
+    start = _numeric(path, "intervals/epochs/start_time", g["start_time"], "times in seconds").astype(np.float64)
+    stop = _numeric(path, "intervals/epochs/stop_time", g["stop_time"], "times in seconds").astype(np.float64)
     tags_data = _strings(g["tags"])
     if "tags_index" in g:
-        ends = np.asarray(g["tags_index"][()], dtype=np.int64)
+        ends = _numeric(path, "intervals/epochs/tags_index", g["tags_index"], "integer end offsets",
+                        ints=True).astype(np.int64)
+        if ends.ndim != 1 or (ends.size and (ends[0] < 0 or np.any(np.diff(ends) < 0)
+                                             or ends[-1] != len(tags_data))):
+            raise _err(path, "intervals/epochs/tags_index", f"non-decreasing end offsets ending at "
+                       f"{len(tags_data)} (the number of tags)", f"{ends.tolist()[:6]}"
+                       + (f" ending at {int(ends[-1])}" if ends.size else ""),
+                       "The ragged tags column is inconsistent; re-export the epochs table.")
         starts = np.concatenate([[0], ends[:-1]])
         tags = [tags_data[a:b] for a, b in zip(starts, ends)]
     else:
@@ -417,6 +489,7 @@ def _read_epochs(path: Path, f, ts, trial_index, trial_stop, tag_map):
     if not (len(start) == len(stop) == len(tags)):
         raise _err(path, "intervals/epochs", "start_time, stop_time and tags of equal length",
                    f"{len(start)}, {len(stop)} and {len(tags)}")
+    _check_intervals(path, "intervals/epochs", start, stop, "epoch")
     compiled = compile_tag_map(tag_map)
     eps = 1e-6
     a_bins = np.searchsorted(ts, start - eps, side="left")
@@ -443,6 +516,27 @@ def _read_epochs(path: Path, f, ts, trial_index, trial_stop, tag_map):
     return segments, unmapped
 
 
+def _check_intervals(path: Path, fld: str, start: np.ndarray, stop: np.ndarray, what: str) -> None:
+    """Interval rows: finite, stop >= start, and no two rows overlapping (1 µs tolerance): an inverted row
+    would silently give no bins, overlapping rows would give bins to two trials/segments."""
+    _check_finite(path, f"{fld}/start_time", start)
+    _check_finite(path, f"{fld}/stop_time", stop)
+    if np.any(stop < start):
+        i = int(np.argmax(stop < start))
+        raise _err(path, f"{fld}/stop_time", "stop_time >= start_time in every row",
+                   f"{what} {i}: start {start[i]:.4f} > stop {stop[i]:.4f} ({int((stop < start).sum())} such row(s))",
+                   "Swap the columns of the inverted rows or drop them.")
+    order = np.argsort(start, kind="stable")
+    s_, e_ = start[order], stop[order]
+    over = s_[1:] < e_[:-1] - 1e-6
+    if over.any():
+        j = int(np.argmax(over))
+        a, b = int(order[j]), int(order[j + 1])
+        raise _err(path, f"{fld}", f"non-overlapping {what}s", f"{what} {a} [{start[a]:.4f}, {stop[a]:.4f}) overlaps "
+                   f"{what} {b} [{start[b]:.4f}, {stop[b]:.4f}) ({int(over.sum())} overlap(s))",
+                   f"Each bin belongs to one {what}; fix the {what} boundaries.")
+
+
 # ----------------------------------------------------------------------------------------------- M2
 
 
@@ -455,7 +549,7 @@ def _read_pair(path: Path, f, key: str) -> tuple[np.ndarray, np.ndarray]:
         if sk not in f:
             raise _err(path, sk, f"TimeSeries 'index' and 'mrs' inside '{key}'",
                        f"{sorted(f[f'acquisition/{key}'].keys())}", fix)
-        d = np.asarray(_get(path, f, f"{sk}/data", "a (T,) array")[()], dtype=np.float64)
+        d = _numeric(path, f"{sk}/data", _get(path, f, f"{sk}/data", "a (T,) array"), "a (T,) array").astype(np.float64)
         if d.ndim == 2 and d.shape[1] == 1:
             d = d[:, 0]
         if d.ndim != 1:
@@ -496,20 +590,16 @@ def _read_m2(path: Path, f) -> dict:
         if col not in g:
             raise _err(path, f"intervals/trials/{col}", "a trials column " + col, f"columns {sorted(g.keys())}",
                        fix)
-    start = np.asarray(g["start_time"][()], dtype=np.float64)
-    stop = np.asarray(g["stop_time"][()], dtype=np.float64)
-    tgt = np.asarray(g["tgt_loc"][()], dtype=np.float32)
+    start = _numeric(path, "intervals/trials/start_time", g["start_time"], "times in seconds").astype(np.float64)
+    stop = _numeric(path, "intervals/trials/stop_time", g["stop_time"], "times in seconds").astype(np.float64)
+    tgt = _numeric(path, "intervals/trials/tgt_loc", g["tgt_loc"], "targets [index, mrs]").astype(np.float32)
     k = start.shape[0]
     if tgt.shape != (k, 2):
         raise _err(path, "intervals/trials/tgt_loc", f"shape ({k}, 2) ([index, mrs] per trial)", f"shape {tgt.shape}")
     if stop.shape != (k,):
         raise _err(path, "intervals/trials/stop_time", f"shape ({k},) like start_time", f"shape {stop.shape}")
-    _check_finite(path, "intervals/trials/start_time", start)
-    _check_finite(path, "intervals/trials/stop_time", stop)
-    if np.any(stop < start):
-        i = int(np.argmax(stop < start))
-        raise _err(path, "intervals/trials/stop_time", "stop_time >= start_time",
-                   f"trial {i}: start {start[i]:.4f} > stop {stop[i]:.4f}")
+    _check_intervals(path, "intervals/trials", start, stop, "trial")
+    _check_finite(path, "intervals/trials/tgt_loc", tgt)
 
     # Official definition: True at the first bin whose timestamp >= the trial's start_time.
     t_start = np.searchsorted(ts, start, side="left").astype(np.int32)
@@ -523,6 +613,30 @@ def _read_m2(path: Path, f) -> dict:
     return dict(velocity=vel, position=pos, bin_times=ts, bin_end=ts + BIN, eval_mask=mask,
                 trial_change=trial_change, trial_index=trial_index, trial_start=t_start, trial_stop=t_stop,
                 tgt_loc=tgt, segments=[], unmapped={}, dims=M2_DIMS)
+
+
+#: Share of spikes outside the bin range above which load_recording warns (with the count).
+OUTSIDE_WARN = 0.01
+
+
+def _spikes_outside(path: Path, spike_times: np.ndarray, n_in: int, bin_end: np.ndarray) -> int:
+    """Spikes the bins do not cover: all of them is an error (a time-base mismatch would otherwise train on
+    zero counts); more than :data:`OUTSIDE_WARN` of them a warning that says how many."""
+    n_out = int(spike_times.size - n_in)
+    if n_out == 0:
+        return 0
+    lo, hi = float(bin_end[0] - BIN), float(bin_end[-1])
+    span = f"[{float(spike_times[0]):.3f}, {float(spike_times[-1]):.3f}] s"
+    if n_in == 0:
+        raise _err(path, "units/spike_times", f"spike times inside the recording's bins [{lo:.3f}, {hi:.3f}] s",
+                   f"all {n_out} spikes outside it (spikes span {span})",
+                   "Spike times and kinematics must share one clock (seconds from session start); check the "
+                   "starting_time/timestamps of the kinematics and the units' time base.")
+    if n_out > OUTSIDE_WARN * spike_times.size:
+        warnings.warn(f"{path.name}: {n_out} of {spike_times.size} spikes ({100 * n_out / spike_times.size:.1f}%) "
+                      f"lie outside the recording's bins [{lo:.3f}, {hi:.3f}] s (spikes span {span}) and are dropped "
+                      "from the counts.", stacklevel=3)
+    return n_out
 
 
 # ----------------------------------------------------------------------------------------------- API
@@ -550,6 +664,7 @@ def load_recording(path: str | Path, tag_map=None, dataset: str | None = None) -
     finally:
         f.close()
     counts = bin_spikes(spike_times, spike_units, n_units, raw["bin_end"])
+    n_out = _spikes_outside(path, spike_times, int(counts.sum()), raw["bin_end"])
     sid = info.session_id if info else path.stem
     return Recording(
         path=str(path), dataset=d, session_id=sid, day=info.day if info else sid,
@@ -559,7 +674,7 @@ def load_recording(path: str | Path, tag_map=None, dataset: str | None = None) -
         trial_change=raw["trial_change"], trial_index=raw["trial_index"], trial_start=raw["trial_start"],
         trial_stop=raw["trial_stop"], tgt_loc=raw["tgt_loc"], segments=raw["segments"],
         spike_times=spike_times, spike_units=spike_units, n_units=n_units, dim_names=tuple(raw["dims"]),
-        unmapped_tags=raw["unmapped"],
+        unmapped_tags=raw["unmapped"], n_spikes_outside=n_out,
     )
 
 
