@@ -416,7 +416,8 @@ def _read_h1(path: Path, f, tag_map) -> dict:
     _check_finite(path, "acquisition/OpenLoopKinematics", pos)
     if "starting_time" in vel_g and "rate" in vel_g["starting_time"].attrs:
         _check_rate(path, "acquisition/OpenLoopKinematicsVelocity/starting_time.rate",
-                    float(vel_g["starting_time"].attrs["rate"]))
+                    _scalar(path, "acquisition/OpenLoopKinematicsVelocity/starting_time.rate",
+                            vel_g["starting_time"].attrs["rate"]))
     ts, kind = _series_times(path, f, "acquisition/OpenLoopKinematics", n)
     if kind == "timestamps":
         _check_uniform(path, "acquisition/OpenLoopKinematics/timestamps", ts)
@@ -448,6 +449,10 @@ def _read_h1(path: Path, f, tag_map) -> dict:
     run_stops = np.concatenate([run_starts[1:], [n]])
     keep = valid[run_starts] if n else np.zeros(0, bool)
     t_start, t_stop = run_starts[keep].astype(np.int32), run_stops[keep].astype(np.int32)
+    if t_start.size == 0:
+        vals = np.unique(trial_num[np.isfinite(trial_num)])[:5].tolist()
+        raise _err(path, "acquisition/TrialNum", "at least one trial (a bin with a finite TrialNum > 0)",
+                   f"none (values {vals or 'all non-finite'})", "TrialNum is 1-indexed; 0/NaN mark bins outside trials.")
     trial_index = np.full(n, -1, dtype=np.int32)
     for k, (a, b) in enumerate(zip(t_start, t_stop)):
         trial_index[a:b] = k
@@ -513,6 +518,11 @@ def _read_epochs(path: Path, f, ts, trial_index, trial_stop, tag_map):
         b = min(int(b_bins[i]), int(trial_stop[k]))
         if b > a:
             segments.append(Segment(trial=k, start=a, stop=b, tag=tag, task=task))
+    if len(start) and not segments and (stop > start).any():
+        raise _err(path, "intervals/epochs", "epochs inside the trials (on the bins' clock "
+                   f"[{ts[0] - BIN:.3f}, {ts[-1]:.3f}] s)", f"{len(start)} epoch(s), none starting inside a trial "
+                   f"(they span [{start.min():.3f}, {stop.max():.3f}] s)",
+                   "Epochs and kinematics must share one clock; check the epochs' times.")
     return segments, unmapped
 
 
@@ -594,6 +604,8 @@ def _read_m2(path: Path, f) -> dict:
     stop = _numeric(path, "intervals/trials/stop_time", g["stop_time"], "times in seconds").astype(np.float64)
     tgt = _numeric(path, "intervals/trials/tgt_loc", g["tgt_loc"], "targets [index, mrs]").astype(np.float32)
     k = start.shape[0]
+    if k == 0:
+        raise _err(path, "intervals/trials", "at least one trial", "an empty trials table", fix)
     if tgt.shape != (k, 2):
         raise _err(path, "intervals/trials/tgt_loc", f"shape ({k}, 2) ([index, mrs] per trial)", f"shape {tgt.shape}")
     if stop.shape != (k,):

@@ -168,3 +168,20 @@ def test_build_on_a_bad_nwb_exits_2_and_keeps_the_earlier_store(debug_stores, tm
     assert_user_error(r, bad.name, "units/spike_times", "spikes outside")
     assert snapshot(store) == before
     assert not [p.name for p in tmp_path.iterdir() if p.name.endswith((".tmp", ".lock"))]
+
+
+def test_h1_without_any_trial_is_an_error(tmp_path):
+    p = write_h1(tmp_path / H1_NAME, trial_num=np.zeros(10))
+    _fails(p, "acquisition/TrialNum", "at least one trial", "values [0.0]", "1-indexed")
+
+
+def test_h1_epochs_all_outside_the_trials_are_an_error(tmp_path):
+    p = write_h1(tmp_path / H1_NAME, epochs=[(50.0, 50.1, "Reach"), (50.1, 50.2, "Grasp")])
+    _fails(p, "'intervals/epochs'", "2 epoch(s), none starting inside a trial", "one clock")
+
+
+def test_m2_empty_trials_table_is_an_error(tmp_path):
+    p = write_m2(tmp_path / M2_NAME)
+    for col, shape in (("start_time", (0,)), ("stop_time", (0,)), ("tgt_loc", (0, 2)), ("id", (0,))):
+        _set(p, f"intervals/trials/{col}", np.zeros(shape))
+    _fails(p, "'intervals/trials'", "at least one trial", "an empty trials table")
