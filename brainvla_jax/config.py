@@ -63,6 +63,13 @@ class PipelineConfig:
     stage_b_steps: int
     stage_b_batch: int = 8
     stage_b_lr: float = 5e-4
+    # "lora": the paper (rank-32 LoRA on the backbone); "full" (ours, tiny presets): every weight of the random
+    # tiny backbone trains — it has no pretrained knowledge for LoRA to keep (docs/method.md)
+    stage_b_backbone: Literal["lora", "full"] = "lora"
+    # (ours) validation of stage B at every checkpoint: fixed batches per split (0: none, the paper's fixed
+    # budget) and early stopping after stage_b_patience evaluations without improvement of the val L1
+    stage_b_eval_batches: int = 0
+    stage_b_patience: int | None = None
     stage_c_steps: int = 1000
     stage_c_batch: int = 32
     stage_c_lr: float = 1e-4
@@ -73,6 +80,10 @@ class PipelineConfig:
     baseline_epochs: int = 30
     baseline_patience: int = 6
     baseline_steps_per_epoch: int | None = None  # None: one pass over the training bins (the paper's epochs)
+    # POYO budget in optimizer steps (ours, CPU presets; None: baseline_epochs × steps_per_epoch as the paper),
+    # cosine decay over it, validation every poyo_eval_every steps with baseline_patience (docs/method.md)
+    poyo_steps: int | None = None
+    poyo_eval_every: int = 100
     lstm_hidden: int = 256
     rollout_batch: int = 64
     max_test_episodes: int | None = None
@@ -85,6 +96,8 @@ class PipelineConfig:
     def __post_init__(self):
         if self.dataset not in ("h1", "m2"):
             raise ValueError(f"PipelineConfig.dataset must be 'h1' or 'm2', got {self.dataset!r}")
+        if self.stage_b_backbone not in ("lora", "full"):
+            raise ValueError(f"PipelineConfig.stage_b_backbone must be 'lora' or 'full', got {self.stage_b_backbone!r}")
         for f_ in ("stage_b_steps", "stage_b_batch", "stage_c_steps", "stage_c_batch", "rollout_batch"):
             if getattr(self, f_) < 1:
                 raise ValueError(f"PipelineConfig.{f_} must be ≥ 1, got {getattr(self, f_)}")
@@ -103,17 +116,20 @@ PIPELINES: dict[str, PipelineConfig] = {
                                stage_c_steps=2, stage_c_batch=4, ckpt_every=1, baseline_epochs=1,
                                lstm_hidden=16, rollout_batch=8, max_test_episodes=4, render_size=128, obs_size=112,
                             baseline_steps_per_epoch=20),
-    # 2-CPU-core budgets (quickstart ≤ 15 min for D1 + D2); the numbers mean nothing about the method.
-    "tiny-d1": PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=400, stage_b_batch=8,
-                              stage_b_lr=1e-3, stage_c_steps=200, stage_c_batch=8, stage_c_lr=1e-3,
+    # 2-CPU-core budgets (quickstart ≤ 15 min for D1 + D2), chosen from the learning curves of docs/method.md
+    # (ours): stage B trains the whole tiny backbone with validation early stopping; POYO gets a step budget.
+    "tiny-d1": PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
+                              stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=4,
+                              stage_c_steps=200, stage_c_batch=8, stage_c_lr=1e-3,
                               ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                               max_test_episodes=24, render_size=128, obs_size=112,
-                              baseline_steps_per_epoch=100),
-    "tiny-d2": PipelineConfig("tiny-d2", "m2", "tiny", "tiny", "tiny", stage_b_steps=400, stage_b_batch=8,
-                              stage_b_lr=1e-3, stage_c_steps=200, stage_c_batch=8, stage_c_lr=1e-3,
+                              baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100),
+    "tiny-d2": PipelineConfig("tiny-d2", "m2", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
+                              stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=4,
+                              stage_c_steps=200, stage_c_batch=8, stage_c_lr=1e-3,
                               ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                               max_test_episodes=24, render_size=128, obs_size=112,
-                              baseline_steps_per_epoch=100),
+                              baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100),
     "paper-d1": PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                                stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64),
     "paper-d2": PipelineConfig("paper-d2", "m2", None, "paper", "paper", stage_b_steps=50_000,

@@ -287,8 +287,11 @@ def _poyo_predict(cfg, store: EpisodeStore, test_sessions, run_dir: Path, progre
     if cfg.baseline_steps_per_epoch is not None:
         steps_per_epoch = min(steps_per_epoch, cfg.baseline_steps_per_epoch)
     val_batches = [to_batch(val, i) for i in range(min(8, max(1, len(val) // bs)))]
-    tcfg = poyo.POYOTrainConfig(model=pcfg, total_steps=cfg.baseline_epochs * steps_per_epoch,
-                                eval_every=steps_per_epoch, patience=cfg.baseline_patience,
+    total, every = cfg.baseline_epochs * steps_per_epoch, steps_per_epoch
+    if cfg.poyo_steps is not None:  # (ours) CPU presets: a step budget chosen from learning curves
+        total, every = cfg.poyo_steps, min(cfg.poyo_eval_every, cfg.poyo_steps)
+    tcfg = poyo.POYOTrainConfig(model=pcfg, total_steps=total,
+                                eval_every=every, patience=cfg.baseline_patience,
                                 log_path=str(run_dir / "log.csv"), progress=progress)
     run_dir.mkdir(parents=True, exist_ok=True)
     model, _ = poyo.train_poyo(lambda step: to_batch(train, step), val_batches, tcfg)
@@ -324,14 +327,15 @@ def _vla_config(cfg, store: EpisodeStore):
     return get_config(cfg.vla, action_dim=A, proprio_dim=A, image_size=cfg.obs_size)
 
 
-def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fraction: float = 1.0, cfg=None):
-    """``batch_fn(step)`` for stage B: full GT frames (stage B crops them at random), raw proprio, raw action
-    chunks and the segment/trial instruction strings."""
+def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fraction: float = 1.0, cfg=None,
+                    split: str = "train", crop: bool = False):
+    """``batch_fn(step)`` for stage B: full GT frames (stage B crops them at random; ``crop=True``: the
+    evaluation's centre crop), raw proprio, raw action chunks and the segment/trial instruction strings."""
     from brainvla_jax.data import instructions as instr
     from brainvla_jax.data.samples import FrameRenderer, StoreSampler
 
-    sampler = StoreSampler(store, "train", batch_size, seed=seed, fraction=fraction)
-    frames = FrameRenderer(StoreEnv.for_store(store, cfg), crop=False)
+    sampler = StoreSampler(store, split, batch_size, seed=seed, fraction=fraction)
+    frames = FrameRenderer(StoreEnv.for_store(store, cfg), crop=crop)
     strings = instr.instructions(store.dataset)
 
     def batch_fn(step: int) -> dict:
@@ -353,13 +357,27 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
     dev = stages.default_device()
     model, tok = stages.initial_policy(_vla_config(cfg, store), base, dev)
     scfg = StageBConfig(steps=steps or cfg.stage_b_steps, batch_size=cfg.stage_b_batch, lr=cfg.stage_b_lr,
-                        lora=lora, save_every=min(cfg.ckpt_every, steps or cfg.stage_b_steps),
+                        lora=lora, full_backbone=lora and cfg.stage_b_backbone == "full",
+                        save_every=min(cfg.ckpt_every, steps or cfg.stage_b_steps),
                         bf16=dev.type == "cuda", dataset_name=f"brainvla_{store.dataset}")
+    eval_fn = None
+    if cfg.stage_b_eval_batches:
+        # (ours) early stopping on validation: teacher-forced L1/R² on fixed batches of each split
+        evb = {}
+        for k, split in enumerate(("train", "val", "test")):
+            try:
+                bf = stage_b_batches(store, scfg.batch_size, seed=100 + k, cfg=cfg, split=split, crop=True)
+            except ValueError:
+                continue  # a split without samples
+            evb[split] = [bf(i) for i in range(cfg.stage_b_eval_batches)]
+        if "val" in evb:
+            eval_fn = stages.stage_b_eval_fn(tok, store.stats, evb)
     res = train_stage_b(model, tok, stage_b_batches(store, scfg.batch_size, fraction=fraction, cfg=cfg), store.stats, out, scfg,
-                        resume=resume, base_dir=base, progress=progress)
+                        resume=resume, base_dir=base, progress=progress, eval_fn=eval_fn,
+                        patience=cfg.stage_b_patience)
     final = Path(out) / "final"
-    if res["checkpoint"] is not None:
-        _link_final(Path(res["checkpoint"]), final)
+    if res["best_checkpoint"] is not None:
+        _link_final(Path(res["best_checkpoint"]), final)
     store.close()
     return res
 

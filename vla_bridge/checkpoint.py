@@ -309,6 +309,7 @@ def oft_dims_from_extras(d: Path, step=None) -> dict:
                              "L1RegressionActionHead state dict.")
         out["action_dim"] = int(sd["model.fc2.weight"].shape[0])
         out["head_hidden"] = int(sd["model.fc1.weight"].shape[0])
+        out["action_queries"] = "queries" in sd  # (ours) learned placeholder embeddings of the tiny presets
     pp = _find_extra(d, "proprio_projector", step)
     out["use_proprio"] = pp is not None
     if pp is not None:

@@ -63,6 +63,8 @@ class VLAConfig:
     use_proprio: bool = True
     chunk: int = 8
     head_hidden: int | None = None
+    # (ours, tiny presets) learned placeholder embeddings instead of zeros; see oft.L1RegressionActionHead
+    action_queries: bool = False
     # stage C fixed-slot prompt
     n_neural_slots: int = 38
     # LoRA (paper: r 32, alpha 16, dropout 0)
@@ -142,8 +144,12 @@ def _tiny_timm_kwargs():
 
 
 _PAPER = VLAConfig()
+# (ours) the tiny presets give the chunk·A placeholders learned embeddings (action_queries): with zeroed
+# placeholders a random 2-layer decoder collapses every chunk step after the first to one output
+# (docs/method.md, "Why stage B could not fit").
 _TINY = VLAConfig(name="tiny", timm_kwargs=_tiny_timm_kwargs(), hidden_size=64, intermediate_size=128,
-                  num_layers=2, num_heads=4, lora_rank=8, lora_alpha=4)  # (ours) same alpha/r = 0.5
+                  num_layers=2, num_heads=4, lora_rank=8, lora_alpha=4,  # (ours) same alpha/r = 0.5
+                  action_queries=True)
 
 #: Named presets. ``-d1``/``-d2`` set action/proprio dims 7/7 and 2/2 (paper D1 / D2); ``debug`` = tiny.
 PRESETS: dict[str, VLAConfig] = {
@@ -212,6 +218,8 @@ def to_hf_config(cfg: VLAConfig, norm_stats: Mapping | None = None) -> dict:
     }
     if any(cfg.timm_kwargs):
         out["timm_model_kwargs"] = [dict(k) for k in cfg.timm_kwargs]
+    if cfg.action_queries:
+        out["action_queries"] = True  # ours: learned placeholder embeddings (tiny presets)
     return out
 
 
@@ -252,6 +260,7 @@ def from_hf_config(d: Mapping, **overrides) -> VLAConfig:
         num_kv_heads=None if lc.num_key_value_heads in (None, lc.num_attention_heads) else lc.num_key_value_heads,
         vocab_size=lc.vocab_size, pad_token_id=int(d.get("pad_token_id", lc.pad_token_id or 32000)),
         rope_theta=theta, rms_norm_eps=float(lc.rms_norm_eps), max_position_embeddings=lc.max_position_embeddings,
+        action_queries=bool(d.get("action_queries", False)),
     )
     kw.update(overrides)
     return VLAConfig(**kw)

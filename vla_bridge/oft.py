@@ -65,13 +65,23 @@ class L1RegressionActionHead(nn.Module):
     """hidden [B, chunk·A, D] → reshape [B, chunk, A·D] → MLPResNet(2 blocks, width ``hidden_dim``) → [B, chunk, A].
 
     151,117,831 parameters at D = 4096, A = 7.
+
+    ``action_queries=True`` (ours, tiny presets only): the head also owns ``queries`` [chunk·A, D], learned
+    input embeddings of the chunk·A placeholder tokens (OFT zeroes them). In a 2-layer random decoder a zero
+    placeholder has no identity of its own: RMSNorm(0) = 0 gives q = k = v = 0, so every placeholder receives the
+    same attention average and all chunk steps after the first collapse to one output (measured in
+    docs/method.md). A 32-layer pretrained Llama separates them through RoPE over depth; the tiny model cannot.
     """
 
-    def __init__(self, input_dim: int, hidden_dim: int, action_dim: int, chunk: int):
+    def __init__(self, input_dim: int, hidden_dim: int, action_dim: int, chunk: int, action_queries: bool = False):
         super().__init__()
         self.action_dim, self.chunk = action_dim, chunk
         self.model = MLPResNet(num_blocks=2, input_dim=input_dim * action_dim, hidden_dim=hidden_dim,
                                output_dim=action_dim)
+        if action_queries:
+            self.queries = nn.Parameter(torch.randn(chunk * action_dim, input_dim) * 0.02)
+        else:
+            self.queries = None
 
     def predict_action(self, actions_hidden: torch.Tensor) -> torch.Tensor:
         b = actions_hidden.shape[0]
@@ -162,7 +172,8 @@ class OFTPolicyModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.vla = vla if vla is not None else PrismaticVLA(cfg)
-        self.action_head = L1RegressionActionHead(cfg.hidden_size, cfg.head_width, cfg.action_dim, cfg.chunk)
+        self.action_head = L1RegressionActionHead(cfg.hidden_size, cfg.head_width, cfg.action_dim, cfg.chunk,
+                                                  action_queries=cfg.action_queries)
         self.proprio_projector = ProprioProjector(cfg.proprio_dim, cfg.hidden_size) if cfg.use_proprio else None
 
     @property
@@ -176,13 +187,18 @@ class OFTPolicyModel(nn.Module):
         return hasattr(self.vla, "peft_config")
 
     def embed_prompt(self, prompt: PromptBatch, slot_embeddings: torch.Tensor | None) -> torch.Tensor:
-        """Token embeddings [B, L, D] with placeholders zeroed and the neural slots replaced."""
+        """Token embeddings [B, L, D] with placeholders zeroed (or set to the learned action queries, tiny
+        presets; ours) and the neural slots replaced."""
         cfg = self.cfg
         emb = self.backbone.embed_tokens(prompt.input_ids)
         pos = torch.arange(emb.shape[1], device=emb.device)[None]
         start = 1 + prompt.prompt_len[:, None]
         act = (pos >= start) & (pos < start + cfg.n_action_tokens)
         emb = emb * (~act)[..., None].to(emb.dtype)
+        q = self.action_head.queries
+        if q is not None:
+            rel = (pos - start).clamp(0, cfg.n_action_tokens - 1)
+            emb = emb + q.to(emb.dtype)[rel] * act[..., None].to(emb.dtype)
         if slot_embeddings is not None:
             if prompt.slot_start is None:
                 raise ValueError("slot_embeddings given but the prompt batch has no neural slots; build it with "

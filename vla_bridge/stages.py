@@ -66,3 +66,47 @@ def validation_action_l1(policy: TorchVLAPolicy, images, proprio, actions, laten
     an = policy.normalize_actions(np.asarray(actions, np.float32))
     pn = policy.normalize_actions(np.asarray(pred, np.float32))
     return float((pn - an).abs().mean())
+
+
+def stage_b_eval_fn(tokenizer, stats, batches_by_split: dict, dataset_key: str | None = None):
+    """(ours) ``eval_fn(model) -> metrics`` for :func:`vla_bridge.train.train_stage_b`: teacher-forced (GT frame,
+    GT proprio, true instruction) predictions on fixed batches of each split.
+
+    batches_by_split: {split: [batch, ...]} with the evaluation view (centre-cropped frames, uint8
+    [B, H, W, 3]), raw ``proprio`` and ``actions`` chunks and ``instructions``. Metrics per split: ``{split}_l1``
+    (normalised L1 over the chunk) and ``{split}_r2`` (R² of the first action of the chunk, per dimension,
+    averaged over dimensions, in normalised units); ``val_loss`` = ``val_l1`` (the early-stopping monitor).
+    """
+    from vla_bridge.oft import stage_b_batch
+    from vla_bridge.policy import BoundsQ99, select_statistics
+    from vla_bridge.dlpack import to_torch
+
+    entry = select_statistics(stats, dataset_key)
+    act_norm, prop_norm = BoundsQ99(entry["action"], "action"), BoundsQ99(entry["proprio"], "proprio")
+
+    def fn(model):
+        from vla_bridge.prismatic import preprocess_images
+
+        dev = next(model.parameters()).device
+        out = {}
+        for split, batches in batches_by_split.items():
+            preds, tgts = [], []
+            for b in batches:
+                im = to_torch(b["images"], device=dev)
+                px = preprocess_images(im, model.cfg.image_size, crop="none", augment=False)
+                pn = prop_norm.normalize(to_torch(b["proprio"], device=dev, dtype=torch.float32))
+                an = act_norm.normalize(to_torch(b["actions"], device=dev, dtype=torch.float32))
+                pred = model(px, stage_b_batch(tokenizer, list(b["instructions"]), model.cfg).to(dev),
+                             pn if model.cfg.use_proprio else None, None).float()
+                preds.append(pred.cpu().numpy())
+                tgts.append(an.cpu().numpy())
+            p, t = np.concatenate(preds), np.concatenate(tgts)
+            out[f"{split}_l1"] = float(np.abs(p - t).mean())
+            p0, t0 = p[:, 0], t[:, 0]
+            ss_res = ((p0 - t0) ** 2).sum(0)
+            ss_tot = ((t0 - t0.mean(0)) ** 2).sum(0) + 1e-12
+            out[f"{split}_r2"] = float(np.mean(1 - ss_res / ss_tot))
+        out["val_loss"] = out.get("val_l1", next(iter(out.values())))
+        return out
+
+    return fn

@@ -63,17 +63,29 @@ class StageBConfig:
     seed: int = 7
     checkpoint_root: RootWeights | Literal["auto"] = "auto"
     dataset_name: str = "brainvla"
+    # (ours, tiny presets) train every backbone weight instead of LoRA: a random tiny backbone has no pretrained
+    # knowledge for LoRA to preserve, and LoRA on random weights leaves its language pathway weak (docs/method.md)
+    full_backbone: bool = False
 
     def __post_init__(self):
         for k in ("steps", "batch_size", "save_every", "log_every"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"StageBConfig.{k} must be >= 1, got {getattr(self, k)!r}.")
+        if self.full_backbone and not self.lora:
+            raise ValueError("StageBConfig: full_backbone=True trains the backbone, lora=False freezes it; pick one "
+                             "(full_backbone=True with the default lora=True means: no adapters, all weights train).")
         if self.image_crop not in ("random", "none"):
             raise ValueError(f"StageBConfig.image_crop must be 'random' or 'none', got {self.image_crop!r}.")
 
 
-def prepare_for_stage_b(model: OFTPolicyModel, *, lora: bool = True) -> OFTPolicyModel:
-    """Freeze the backbone; add LoRA (``lora=True``) — trainable = LoRA + action head + proprio projector."""
+def prepare_for_stage_b(model: OFTPolicyModel, *, lora: bool = True, full_backbone: bool = False) -> OFTPolicyModel:
+    """Freeze the backbone; add LoRA (``lora=True``) — trainable = LoRA + action head + proprio projector.
+    ``full_backbone=True`` (ours, tiny presets): no adapters, every weight trains."""
+    if full_backbone:
+        if model.has_lora:
+            raise ValueError("full_backbone=True but the model has LoRA adapters; build a fresh policy.")
+        model.requires_grad_(True)
+        return model
     if lora and not model.has_lora:
         apply_lora(model)
     if not lora:
@@ -158,8 +170,15 @@ def stage_b_loss(model: OFTPolicyModel, tokenizer: PromptTokenizer, images: torc
 def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: Callable[[int], Mapping],
                   stats: Mapping, out_dir: str | Path, cfg: StageBConfig = StageBConfig(), *,
                   resume: bool = False, base_dir: str | Path | None = None, progress: bool = True,
-                  dataset_key: str | None = None) -> dict:
-    """Run stage B; returns {"step", "loss" (last logged), "history": [(step, loss)], "checkpoint": path}.
+                  dataset_key: str | None = None, eval_fn: Callable[[OFTPolicyModel], Mapping] | None = None,
+                  patience: int | None = None) -> dict:
+    """Run stage B; returns {"step", "loss" (last logged), "history": [(step, loss)], "checkpoint": path,
+    "best_checkpoint", "best_step", "evals"}.
+
+    eval_fn (ours): called on every checkpoint step with the model (in eval mode, no grad) and returns metrics,
+    ``"val_loss"`` (lower is better) among them; rows go to ``eval.csv``. The checkpoint with the lowest
+    val_loss is ``best_checkpoint``; with ``patience`` training stops after that many evaluations without
+    improvement (early stopping on validation, as the paper does for its baselines).
 
     model: a policy on its training device (backbone typically bf16 on GPU; trainable parts are kept float32 —
     peft casts LoRA weights to float32, ours for the heads); stats: dataset statistics (dict as in
@@ -171,8 +190,18 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    prepare_for_stage_b(model, lora=cfg.lora)
     dev = next(model.parameters()).device
+    last_resume = None
+    if resume:
+        cks = _checkpoints(out)
+        last_resume = cks[max(cks)] if cks else None
+    if last_resume is not None and cfg.full_backbone:
+        # the whole backbone trained: restore it before the optimizer takes its Parameters
+        from vla_bridge.checkpoint import load_backbone_weights_
+
+        load_backbone_weights_(model.vla, last_resume, device=dev)
+        model.backbone.rebuild_rotary_(dev)
+    prepare_for_stage_b(model, lora=cfg.lora, full_backbone=cfg.full_backbone)
     for mod in (model.action_head, model.proprio_projector):
         if mod is not None:
             mod.float()
@@ -185,10 +214,9 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     step = 0
-    if resume:
-        cks = _checkpoints(out)
-        if cks:
-            last = cks[max(cks)]
+    if last_resume is not None:
+        if True:
+            last = last_resume
             _load_trainables_(model, last)
             st = torch.load(last / TRAINER_STATE, map_location="cpu", weights_only=True)
             opt.load_state_dict(st["optimizer"])
@@ -227,6 +255,33 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
         torch.save(st, ck / TRAINER_STATE)
         return ck
 
+    evals, best = [], {"val_loss": None, "step": None, "checkpoint": None, "bad": 0}
+    eval_path = out / "eval.csv"
+    if step == 0 and eval_path.exists():
+        eval_path.unlink()
+
+    def evaluate(s: int, ck: Path) -> bool:
+        """Run eval_fn, log it, track the best checkpoint; True = stop early."""
+        model.eval()
+        with torch.no_grad():
+            m = dict(eval_fn(model))
+        model.train()
+        if "val_loss" not in m:
+            raise ValueError(f"eval_fn must return a dict with 'val_loss'; got keys {sorted(m)}.")
+        row = {"step": s, "train_loss": loss_v, **{k: float(v) for k, v in m.items()}}
+        evals.append(row)
+        with open(eval_path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if f.tell() == 0:
+                w.writeheader()
+            w.writerow(row)
+        v = row["val_loss"]
+        if best["val_loss"] is None or v < best["val_loss"]:
+            best.update(val_loss=v, step=s, checkpoint=ck, bad=0)
+        else:
+            best["bad"] += 1
+        return patience is not None and best["bad"] >= patience
+
     try:
         while step < cfg.steps:
             batch = batch_fn(step)
@@ -252,10 +307,16 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
                 logf.flush()
             if step % cfg.save_every == 0 or step == cfg.steps:
                 last_ck = save(step)
+                if eval_fn is not None and evaluate(step, last_ck):
+                    if progress:
+                        print(f"stage B: early stop at step {step} (best val_loss {best['val_loss']:.4f} at step "
+                              f"{best['step']})")
+                    break
     finally:
         bar.close()
         logf.close()
-    return {"step": step, "loss": loss_v, "history": history, "checkpoint": last_ck}
+    return {"step": step, "loss": loss_v, "history": history, "checkpoint": last_ck,
+            "best_checkpoint": best["checkpoint"] or last_ck, "best_step": best["step"], "evals": evals}
 
 
 # ---------------------------------------------------------------------------------------------------------------
