@@ -69,6 +69,12 @@ class PipelineConfig:
     # (ours) validation of stage B at every checkpoint: fixed batches per split (0: none, the paper's fixed
     # budget) and early stopping after stage_b_patience evaluations without improvement of the val L1
     stage_b_eval_batches: int = 0
+    # (ours) stage-B objective: "l1" (the paper) or "mse" (tiny presets; docs/method.md "L1 vs MSE")
+    stage_b_loss: Literal["l1", "mse"] = "l1"
+    # (ours) pre-render a fixed pool of this many training samples once and draw stage-B batches from it (0: a
+    # fresh render per batch, as the paper's data loader reads stored frames); on 2 shared CPU cores rendering
+    # 8 frames inside every torch step cost 2-9 s/step against 0.1 s/step for the step itself
+    stage_b_pool: int = 0
     stage_b_patience: int | None = None
     stage_c_steps: int = 1000
     stage_c_batch: int = 32
@@ -96,6 +102,8 @@ class PipelineConfig:
     def __post_init__(self):
         if self.dataset not in ("h1", "m2"):
             raise ValueError(f"PipelineConfig.dataset must be 'h1' or 'm2', got {self.dataset!r}")
+        if self.stage_b_loss not in ("l1", "mse"):
+            raise ValueError(f"PipelineConfig.stage_b_loss must be 'l1' or 'mse', got {self.stage_b_loss!r}")
         if self.stage_b_backbone not in ("lora", "full"):
             raise ValueError(f"PipelineConfig.stage_b_backbone must be 'lora' or 'full', got {self.stage_b_backbone!r}")
         for f_ in ("stage_b_steps", "stage_b_batch", "stage_c_steps", "stage_c_batch", "rollout_batch"):
@@ -120,13 +128,15 @@ PIPELINES: dict[str, PipelineConfig] = {
     # (ours): stage B trains the whole tiny backbone with validation early stopping; POYO gets a step budget.
     "tiny-d1": PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
                               stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=4,
-                              stage_c_steps=200, stage_c_batch=8, stage_c_lr=1e-3,
+                              stage_b_loss="mse", stage_b_pool=4096,
+                              stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
                               ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                               max_test_episodes=24, render_size=128, obs_size=112,
                               baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100),
     "tiny-d2": PipelineConfig("tiny-d2", "m2", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
                               stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=4,
-                              stage_c_steps=200, stage_c_batch=8, stage_c_lr=1e-3,
+                              stage_b_loss="mse", stage_b_pool=4096,
+                              stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
                               ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                               max_test_episodes=24, render_size=128, obs_size=112,
                               baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100),

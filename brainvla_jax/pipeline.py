@@ -338,8 +338,26 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
     frames = FrameRenderer(StoreEnv.for_store(store, cfg), crop=crop)
     strings = instr.instructions(store.dataset)
 
+    names = ("pose", "chunk", "instruction_id", "qpos", "mocap_pos")
+    pool_n = 0 if cfg is None else int(getattr(cfg, "stage_b_pool", 0) or 0)
+    if pool_n > 0:
+        # (ours) a fixed pool of pre-rendered samples (rendered 64 at a time), batches drawn from it per step
+        idx = np.random.default_rng([seed, 12345]).choice(len(sampler), min(pool_n, len(sampler)), replace=False)
+        pool = sampler.arrays(np.sort(idx), names)
+        imgs = [np.asarray(frames(pool["qpos"][i:i + 64], pool["mocap_pos"][i:i + 64]))
+                for i in range(0, len(idx), 64)]
+        pool["images"] = np.concatenate(imgs)
+
+        def batch_fn(step: int) -> dict:
+            k = np.random.default_rng([seed, int(step)]).integers(0, len(pool["images"]), batch_size)
+            return dict(images=pool["images"][k], proprio=pool["pose"][k].astype(np.float32),
+                        actions=pool["chunk"][k].astype(np.float32),
+                        instructions=[strings[i] for i in pool["instruction_id"][k]])
+
+        return batch_fn
+
     def batch_fn(step: int) -> dict:
-        b = sampler.batch(step, with_tokens=False, names=("pose", "chunk", "instruction_id", "qpos", "mocap_pos"))
+        b = sampler.batch(step, with_tokens=False, names=names)
         return dict(images=frames(b["qpos"], b["mocap_pos"]), proprio=b["pose"].astype(np.float32),
                     actions=b["chunk"].astype(np.float32), instructions=[strings[i] for i in b["instruction_id"]])
 
@@ -357,7 +375,7 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
     dev = stages.default_device()
     model, tok = stages.initial_policy(_vla_config(cfg, store), base, dev)
     scfg = StageBConfig(steps=steps or cfg.stage_b_steps, batch_size=cfg.stage_b_batch, lr=cfg.stage_b_lr,
-                        lora=lora, full_backbone=lora and cfg.stage_b_backbone == "full",
+                        lora=lora, full_backbone=lora and cfg.stage_b_backbone == "full", loss=cfg.stage_b_loss,
                         save_every=min(cfg.ckpt_every, steps or cfg.stage_b_steps),
                         bf16=dev.type == "cuda", dataset_name=f"brainvla_{store.dataset}")
     eval_fn = None
@@ -366,7 +384,10 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
         evb = {}
         for k, split in enumerate(("train", "val", "test")):
             try:
-                bf = stage_b_batches(store, scfg.batch_size, seed=100 + k, cfg=cfg, split=split, crop=True)
+                import dataclasses as _dc
+
+                bf = stage_b_batches(store, scfg.batch_size, seed=100 + k, cfg=_dc.replace(cfg, stage_b_pool=0),
+                                     split=split, crop=True)
             except ValueError:
                 continue  # a split without samples
             evb[split] = [bf(i) for i in range(cfg.stage_b_eval_batches)]
@@ -552,9 +573,29 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     bar = tqdm(total=total, initial=start, desc=f"stage C ({objective})", disable=not progress)
     t0 = time.time()
     m = {}
+    pool = None
+    if objective != "align" and cfg.stage_b_pool > 0:
+        # (ours) the stage-B frame pool for stage C too: a fixed set of training samples rendered once (64 at a
+        # time); each step draws its batch from it and tokenises the spike windows on the fly
+        rng0 = np.random.default_rng([1, 54321])
+        pidx = np.sort(rng0.choice(len(sampler), min(cfg.stage_b_pool, len(sampler)), replace=False))
+        pa = sampler.arrays(pidx, ("qpos", "mocap_pos"))
+        pool = dict(idx=pidx, images=np.concatenate([np.asarray(frames(pa["qpos"][i:i + 64], pa["mocap_pos"][i:i + 64]))
+                                                     for i in range(0, len(pidx), 64)]))
+
+    def train_batch(step):
+        if pool is None:
+            return sampler.batch(step, names=("pose", "chunk", "instruction_id", "qpos", "mocap_pos"))
+        k = np.random.default_rng([1, int(step)]).integers(0, len(pool["idx"]), cfg.stage_c_batch)
+        idx = pool["idx"][k]
+        b = sampler.arrays(idx, ("pose", "chunk", "instruction_id"))
+        b.update(sampler.tokens(idx))
+        b["images"] = pool["images"][k]
+        return b
+
     try:
         for step in range(start, total):
-            b = sampler.batch(step, names=("pose", "chunk", "instruction_id", "qpos", "mocap_pos"))
+            b = train_batch(step)
             ids = jnp.asarray(b["instruction_id"], jnp.int32)
             enc = dict(unit=jnp.asarray(b["unit"]), time=jnp.asarray(b["time"]), type=jnp.asarray(b["type"]),
                        mask=jnp.asarray(b["mask"]), instruction_ids=ids, z_lang=lang[ids],
@@ -564,7 +605,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
                 state, mm = jstep(state, enc)
                 m = {"loss": float(mm["loss"]), "action_loss": float("nan"), "align_loss": float(mm["align_loss"])}
             else:
-                enc.update(images=frames(b["qpos"], b["mocap_pos"]), proprio=b["pose"].astype(np.float32),
+                enc.update(images=b["images"] if "images" in b else frames(b["qpos"], b["mocap_pos"]),
+                           proprio=b["pose"].astype(np.float32),
                            actions=b["chunk"].astype(np.float32))
                 params, opt_state, m = cstep(state.params, state.opt_state, enc)
                 state = state.replace(params=params, opt_state=opt_state, step=state.step + 1)

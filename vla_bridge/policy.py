@@ -113,7 +113,7 @@ class TorchVLAPolicy:
     def __init__(self, model: OFTPolicyModel, tokenizer: PromptTokenizer, stats: Mapping, *,
                  instructions: Sequence[str] | str | None = None, dataset_key: str | None = None,
                  image_crop: Literal["none", "center"] = "none", conditioning: Conditioning = "auto",
-                 autocast: bool = True, freeze: bool = True):
+                 autocast: bool = True, freeze: bool = True, action_loss: Literal["l1", "mse"] = "l1"):
         if image_crop not in ("none", "center"):
             raise ValueError(f"image_crop must be 'none' or 'center', got {image_crop!r}.")
         if conditioning not in ("auto", "instruction", "neural"):
@@ -132,6 +132,10 @@ class TorchVLAPolicy:
                 raise ValueError(f"proprio statistics have {self.proprio_norm.dim} dims, the policy "
                                  f"{self.cfg.proprio_dim}.")
         self.instructions = _instruction_table(instructions)
+        if action_loss not in ("l1", "mse"):
+            raise ValueError(f"action_loss must be 'l1' or 'mse', got {action_loss!r}.")
+        # stage C's action loss: the objective the policy was trained with (L1, the paper; MSE, tiny presets)
+        self.action_loss = action_loss
         self.image_crop, self.conditioning, self.autocast = image_crop, conditioning, autocast
         self.chunk, self.action_dim = self.cfg.chunk, self.cfg.action_dim
         self._prompt_cache: dict[str, list[int]] = {}
@@ -218,7 +222,7 @@ class TorchVLAPolicy:
     # stage C ---------------------------------------------------------------------------------------------------
     def action_loss_and_grad(self, z: Any, images: Any, proprio_norm: Any, actions_norm: Any
                              ) -> tuple[torch.Tensor, torch.Tensor]:
-        """L1 action loss of the frozen policy conditioned on neural slots ``z`` and its gradient w.r.t. ``z``.
+        """L1 (``action_loss="mse"``: MSE) action loss of the frozen policy conditioned on neural slots ``z`` and its gradient w.r.t. ``z``.
 
         z [B, 38, D] (JAX/torch; any float dtype), images uint8 [B, H, W, 3], proprio_norm [B, P] and
         actions_norm [B, chunk, A] normalised. Returns (loss scalar float32, dL/dz with z's shape and dtype).
@@ -239,7 +243,8 @@ class TorchVLAPolicy:
         with torch.enable_grad(), self._autocast():
             pred = self.model(px, prompt, pn, zt)
         dt = torch.promote_types(pred.dtype, torch.float32)  # float32 for bf16, float64 kept (gradient checks)
-        loss = F.l1_loss(pred.to(dt), an.to(dt))
+        lf = F.mse_loss if self.action_loss == "mse" else F.l1_loss
+        loss = lf(pred.to(dt), an.to(dt))
         (dz,) = torch.autograd.grad(loss, zt)
         return loss.detach(), dz
 

@@ -55,8 +55,9 @@ def load_frozen_policy(policy_dir, stats, instructions: str, conditioning="auto"
         d = d / "final"
     dev = default_device()
     lp = vck.load_policy(d, device=dev, dtype=_weight_dtype(dev))
+    loss = (lp.meta.get("stage_b") or {}).get("loss", "l1")  # stage C reuses the stage-B objective
     return TorchVLAPolicy(lp.model, lp.tokenizer, lp.stats or stats, instructions=instructions,
-                          image_crop="none", conditioning=conditioning)
+                          image_crop="none", conditioning=conditioning, action_loss=loss)
 
 
 def validation_action_l1(policy: TorchVLAPolicy, images, proprio, actions, latents) -> float:

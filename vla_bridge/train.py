@@ -66,6 +66,10 @@ class StageBConfig:
     # (ours, tiny presets) train every backbone weight instead of LoRA: a random tiny backbone has no pretrained
     # knowledge for LoRA to preserve, and LoRA on random weights leaves its language pathway weak (docs/method.md)
     full_backbone: bool = False
+    # "l1": OFT's L1 on normalised actions (the paper). "mse" (ours, tiny presets): mostly-zero velocities pull an
+    # L1 model that cannot yet tell holding from moving to the conditional median 0 (R² 0); MSE's conditional
+    # mean is informative from the start (docs/method.md, "L1 vs MSE")
+    loss: Literal["l1", "mse"] = "l1"
 
     def __post_init__(self):
         for k in ("steps", "batch_size", "save_every", "log_every"):
@@ -74,6 +78,8 @@ class StageBConfig:
         if self.full_backbone and not self.lora:
             raise ValueError("StageBConfig: full_backbone=True trains the backbone, lora=False freezes it; pick one "
                              "(full_backbone=True with the default lora=True means: no adapters, all weights train).")
+        if self.loss not in ("l1", "mse"):
+            raise ValueError(f"StageBConfig.loss must be 'l1' or 'mse', got {self.loss!r}.")
         if self.image_crop not in ("random", "none"):
             raise ValueError(f"StageBConfig.image_crop must be 'random' or 'none', got {self.image_crop!r}.")
 
@@ -154,9 +160,10 @@ def _batch_tensors(batch: Mapping, act_norm: BoundsQ99, prop_norm: BoundsQ99 | N
 
 def stage_b_loss(model: OFTPolicyModel, tokenizer: PromptTokenizer, images: torch.Tensor,
                  proprio_norm: torch.Tensor | None, actions_norm: torch.Tensor, instructions, *,
-                 crop: str = "random", augment: bool = True, generator=None, autocast: bool = True
-                 ) -> torch.Tensor:
-    """L1 loss of one stage-B batch (language-conditioned), differentiable w.r.t. the trainable parameters."""
+                 crop: str = "random", augment: bool = True, generator=None, autocast: bool = True,
+                 loss: str = "l1") -> torch.Tensor:
+    """L1 (or, tiny presets, MSE; ours) loss of one stage-B batch (language-conditioned), differentiable w.r.t.
+    the trainable parameters."""
     dev = images.device
     px = preprocess_images(images, model.cfg.image_size, crop=crop if augment else "none", augment=augment,
                            generator=generator)
@@ -164,6 +171,8 @@ def stage_b_loss(model: OFTPolicyModel, tokenizer: PromptTokenizer, images: torc
     on = autocast and dev.type == "cuda"
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=on) if on else torch.autocast("cpu", enabled=False):
         pred = model(px, prompt, proprio_norm, None)
+    if loss == "mse":
+        return F.mse_loss(pred.float(), actions_norm)
     return F.l1_loss(pred.float(), actions_norm)
 
 
@@ -287,7 +296,7 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
             batch = batch_fn(step)
             images, pn, an, instr = _batch_tensors(batch, act_norm, prop_norm, dev, model.cfg)
             loss = stage_b_loss(model, tokenizer, images, pn, an, instr, crop=cfg.image_crop, augment=cfg.augment,
-                                generator=gen, autocast=cfg.bf16)
+                                generator=gen, autocast=cfg.bf16, loss=cfg.loss)
             if not math.isfinite(loss.item()):
                 raise FloatingPointError(f"stage B loss is {loss.item()} at step {step}; check the batch (NaN in "
                                          "actions/proprio?) or lower the learning rate.")
