@@ -642,6 +642,41 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     return {"step": int(state.step), "best_step": es["best_step"], "best_val_loss": es["best"], **m}
 
 
+def instruction_retrieval(cfg, store_path, encoder_dir, policy_dir, split: str = "test", n_batches: int = 16,
+                          batch_size: int = 32, seed: int = 3) -> dict:
+    """Held-out instruction retrieval from neural embeddings (issue 11): for samples of ``split``, rank every
+    instruction of the dataset by the cosine between the sample's pooled encoder output (mean over the 38
+    latents) and the instruction's language target (the frozen policy's masked-mean token embeddings).
+
+    Returns {"top1", "top5", "n", "n_instructions", "chance_top1"}; chance = 1 / number of instructions."""
+    import jax.numpy as jnp
+
+    from brainvla_jax.align import mean_over_latents
+    from brainvla_jax.data import instructions as instr
+    from brainvla_jax.data.samples import StoreSampler
+
+    store = EpisodeStore(store_path)
+    policy = load_trained_policy(policy_dir, store)
+    strings = list(instr.instructions(store.dataset))
+    lang = np.asarray(policy.language_targets(strings), np.float32)
+    lang /= np.linalg.norm(lang, axis=1, keepdims=True) + 1e-12
+    encode, params = load_encoder(encoder_dir, cfg, store)
+    sampler = StoreSampler(store, split, batch_size, seed=seed)
+    hits1 = hits5 = n = 0
+    for i in range(n_batches):
+        b = sampler.batch(i, names=("instruction_id",))
+        z = encode(params, jnp.asarray(b["unit"]), jnp.asarray(b["time"]), jnp.asarray(b["type"]), jnp.asarray(b["mask"]))
+        zn = np.asarray(mean_over_latents(z), np.float32)
+        zn /= np.linalg.norm(zn, axis=1, keepdims=True) + 1e-12
+        order = np.argsort(-(zn @ lang.T), axis=1)
+        ids = np.asarray(b["instruction_id"])
+        hits1 += int((order[:, 0] == ids).sum())
+        hits5 += int((order[:, :5] == ids[:, None]).any(1).sum())
+        n += len(ids)
+    store.close()
+    return dict(top1=hits1 / n, top5=hits5 / n, n=n, n_instructions=len(strings), chance_top1=1 / len(strings))
+
+
 def load_encoder(enc_dir, cfg, store: EpisodeStore, which: str = "best"):
     """(encode_fn(params, unit, time, type, mask) -> Z, params) from a stage C run directory."""
     from flax import nnx

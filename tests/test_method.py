@@ -115,8 +115,8 @@ def test_stage_b_eval_fn_reports_per_split_metrics(tok):
              actions=rng.uniform(-1, 1, (4, 8, 2)), instructions=["flex the index finger"] * 4)
     with torch.no_grad():
         out = stage_b_eval_fn(tok, stats, {"train": [b], "val": [b]})(m)
-    assert set(out) == {"train_l1", "train_r2", "val_l1", "val_r2", "val_loss"}
-    assert out["val_loss"] == out["val_l1"] == pytest.approx(out["train_l1"])
+    assert set(out) == {"train_l1", "train_mse", "train_r2", "val_l1", "val_mse", "val_r2", "val_loss"}
+    assert out["val_loss"] == out["val_mse"] == pytest.approx(out["train_mse"])
     assert np.isfinite(list(out.values())).all()
 
 

@@ -165,7 +165,8 @@ def _reference_forward(m, px, ids_list, proprio, z=None, slot_start=None):
         e = bb.embed_tokens(torch.tensor([ids]))
         if z is not None:
             e = torch.cat([e[:, :slot_start], z[i:i + 1], e[:, slot_start + cfg.n_neural_slots:]], 1)
-        zeros = torch.zeros(1, cfg.n_action_tokens, cfg.hidden_size)
+        q = m.action_head.queries  # tiny presets (ours): learned placeholder embeddings; paper: zeros
+        zeros = torch.zeros(1, cfg.n_action_tokens, cfg.hidden_size) if q is None else q[None]
         eos = bb.embed_tokens(torch.tensor([[cfg.eos_token_id]]))
         vis = torch.cat([bb.patch_embeddings(px[i:i + 1]), m.proprio_projector(proprio[i:i + 1])[:, None]], 1)
         seq = torch.cat([e[:, :1], vis, e[:, 1:], zeros, eos], 1)

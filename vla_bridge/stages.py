@@ -75,8 +75,9 @@ def stage_b_eval_fn(tokenizer, stats, batches_by_split: dict, dataset_key: str |
 
     batches_by_split: {split: [batch, ...]} with the evaluation view (centre-cropped frames, uint8
     [B, H, W, 3]), raw ``proprio`` and ``actions`` chunks and ``instructions``. Metrics per split: ``{split}_l1``
-    (normalised L1 over the chunk) and ``{split}_r2`` (R² of the first action of the chunk, per dimension,
-    averaged over dimensions, in normalised units); ``val_loss`` = ``val_l1`` (the early-stopping monitor).
+    (normalised L1 over the chunk), ``{split}_mse`` and ``{split}_r2`` (R² of the first action of the chunk, per
+    dimension, averaged over dimensions, in normalised units); ``val_loss`` = ``val_mse``, the early-stopping
+    monitor (MSE, not L1: R² is what is reported, and a model leaving the median-0 plateau first raises its L1).
     """
     from vla_bridge.oft import stage_b_batch
     from vla_bridge.policy import BoundsQ99, select_statistics
@@ -103,11 +104,12 @@ def stage_b_eval_fn(tokenizer, stats, batches_by_split: dict, dataset_key: str |
                 tgts.append(an.cpu().numpy())
             p, t = np.concatenate(preds), np.concatenate(tgts)
             out[f"{split}_l1"] = float(np.abs(p - t).mean())
+            out[f"{split}_mse"] = float(((p - t) ** 2).mean())
             p0, t0 = p[:, 0], t[:, 0]
             ss_res = ((p0 - t0) ** 2).sum(0)
             ss_tot = ((t0 - t0.mean(0)) ** 2).sum(0) + 1e-12
             out[f"{split}_r2"] = float(np.mean(1 - ss_res / ss_tot))
-        out["val_loss"] = out.get("val_l1", next(iter(out.values())))
+        out["val_loss"] = out.get("val_mse", next(iter(out.values())))
         return out
 
     return fn
