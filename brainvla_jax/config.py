@@ -127,14 +127,14 @@ PIPELINES: dict[str, PipelineConfig] = {
     # 2-CPU-core budgets (quickstart ≤ 15 min for D1 + D2), chosen from the learning curves of docs/method.md
     # (ours): stage B trains the whole tiny backbone with validation early stopping; POYO gets a step budget.
     "tiny-d1": PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
-                              stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=4,
+                              stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
                               stage_b_loss="mse", stage_b_pool=4096,
                               stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
                               ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                               max_test_episodes=24, render_size=128, obs_size=112,
                               baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100),
     "tiny-d2": PipelineConfig("tiny-d2", "m2", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
-                              stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=4,
+                              stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
                               stage_b_loss="mse", stage_b_pool=4096,
                               stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
                               ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,

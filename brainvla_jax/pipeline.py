@@ -658,7 +658,7 @@ def instruction_retrieval(cfg, store_path, encoder_dir, policy_dir, split: str =
     store = EpisodeStore(store_path)
     policy = load_trained_policy(policy_dir, store)
     strings = list(instr.instructions(store.dataset))
-    lang = np.asarray(policy.language_targets(strings), np.float32)
+    lang = np.array(policy.language_targets(strings), np.float32)
     lang /= np.linalg.norm(lang, axis=1, keepdims=True) + 1e-12
     encode, params = load_encoder(encoder_dir, cfg, store)
     sampler = StoreSampler(store, split, batch_size, seed=seed)
@@ -666,7 +666,7 @@ def instruction_retrieval(cfg, store_path, encoder_dir, policy_dir, split: str =
     for i in range(n_batches):
         b = sampler.batch(i, names=("instruction_id",))
         z = encode(params, jnp.asarray(b["unit"]), jnp.asarray(b["time"]), jnp.asarray(b["type"]), jnp.asarray(b["mask"]))
-        zn = np.asarray(mean_over_latents(z), np.float32)
+        zn = np.array(mean_over_latents(z), np.float32)
         zn /= np.linalg.norm(zn, axis=1, keepdims=True) + 1e-12
         order = np.argsort(-(zn @ lang.T), axis=1)
         ids = np.asarray(b["instruction_id"])

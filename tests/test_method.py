@@ -181,3 +181,33 @@ def test_poyo_beats_a_constant_predictor_on_held_out_sessions(debug_stores, tmp_
     mse_poyo, mse_const = float(np.mean((p - y) ** 2)), float(np.mean((mean - y) ** 2))
     assert mse_poyo < 0.95 * mse_const, (mse_poyo, mse_const)
     store.close()
+
+
+def test_tiny_recipe_pipeline_path_at_debug_size(debug_stores, tmp_path):
+    """The tiny presets' recipe end to end at debug size: frame pool, whole backbone, MSE, stage-B validation with
+    early stopping (final = best checkpoint), stage C on the pool with the policy's objective, retrieval."""
+    import json
+    from pathlib import Path
+
+    from brainvla_jax import pipeline
+    from brainvla_jax.config import get_pipeline
+
+    cfg = dataclasses.replace(get_pipeline("debug-d2"), stage_b_backbone="full", stage_b_loss="mse", stage_b_pool=16,
+                              stage_b_eval_batches=1, stage_b_patience=1, ckpt_every=1)
+    res = pipeline.train_policy(cfg, debug_stores["m2"], tmp_path / "policy", steps=3, progress=False)
+    rows = (tmp_path / "policy" / "eval.csv").read_text().splitlines()
+    assert rows[0].startswith("step,train_loss,train_l1,train_mse,train_r2,val_l1")
+    assert 2 <= len(rows) - 1 <= 3 and res["best_step"] is not None
+    assert Path(tmp_path / "policy" / "final").resolve().name == f"checkpoint-{res['best_step']:06d}"
+    meta = json.loads((tmp_path / "policy" / "final" / "brainvla_policy.json").read_text())
+    assert meta["stage_b"]["loss"] == "mse" and meta["stage_b"]["full_backbone"] and not meta["lora"]
+    from brainvla_jax.data.episodes import EpisodeStore
+
+    with EpisodeStore(debug_stores["m2"]) as st:
+        assert pipeline.load_trained_policy(tmp_path / "policy", st).action_loss == "mse"
+    out = pipeline.stage_c(cfg, debug_stores["m2"], tmp_path / "enc", tmp_path / "policy", steps=2, progress=False)
+    assert out["step"] == 2 and np.isfinite(out["action_loss"])
+    r = pipeline.instruction_retrieval(cfg, debug_stores["m2"], tmp_path / "enc", tmp_path / "policy", n_batches=2,
+                                       batch_size=8)
+    assert r["n"] == 16 and r["n_instructions"] == 17
+    assert 0 <= r["top1"] <= r["top5"] <= 1
