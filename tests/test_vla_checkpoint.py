@@ -164,7 +164,9 @@ def test_save_load_round_trip(tmp_path, model, tok, inputs, root):
     d = save_policy(tmp_path / root, m, tok, step=12, stats=STATS, root=root, max_shard_bytes=SHARD)
     assert (d / "action_head--12_checkpoint.pt").is_file() and (d / "proprio_projector--12_checkpoint.pt").is_file()
     sd = torch.load(d / "action_head--12_checkpoint.pt", weights_only=True)
-    assert all(k.startswith("module.model.") for k in sd)
+    # OFT's keys; plus, on the tiny presets only (ours), the learned placeholder embeddings
+    assert all(k.startswith("module.model.") for k in sd if k != "module.queries")
+    assert ("module.queries" in sd) == m.cfg.action_queries
     base = None
     if root == "none":
         assert not (d / INDEX_NAME).exists()
