@@ -306,8 +306,11 @@ def _poyo_predict(cfg, store: EpisodeStore, test_sessions, run_dir: Path, progre
     if cfg.baseline_steps_per_epoch is not None:
         steps_per_epoch = min(steps_per_epoch, cfg.baseline_steps_per_epoch)
     val_batches = [to_batch(val, i) for i in range(min(8, max(1, len(val) // bs)))]
-    tcfg = poyo.POYOTrainConfig(model=pcfg, total_steps=cfg.baseline_epochs * steps_per_epoch,
-                                eval_every=steps_per_epoch, patience=cfg.baseline_patience,
+    total, every = cfg.baseline_epochs * steps_per_epoch, steps_per_epoch
+    if cfg.poyo_steps is not None:  # (ours) CPU presets: a step budget chosen from learning curves
+        total, every = cfg.poyo_steps, min(cfg.poyo_eval_every, cfg.poyo_steps)
+    tcfg = poyo.POYOTrainConfig(model=pcfg, total_steps=total,
+                                eval_every=every, patience=cfg.baseline_patience,
                                 log_path=str(run_dir / "log.csv"), progress=progress)
     run_dir.mkdir(parents=True, exist_ok=True)
     model, _ = poyo.train_poyo(lambda step: to_batch(train, step), val_batches, tcfg)
@@ -343,18 +346,37 @@ def _vla_config(cfg, store: EpisodeStore):
     return get_config(cfg.vla, action_dim=A, proprio_dim=A, image_size=cfg.obs_size)
 
 
-def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fraction: float = 1.0, cfg=None):
-    """``batch_fn(step)`` for stage B: full GT frames (stage B crops them at random), raw proprio, raw action
-    chunks and the segment/trial instruction strings."""
+def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fraction: float = 1.0, cfg=None,
+                    split: str = "train", crop: bool = False):
+    """``batch_fn(step)`` for stage B: full GT frames (stage B crops them at random; ``crop=True``: the
+    evaluation's centre crop), raw proprio, raw action chunks and the segment/trial instruction strings."""
     from brainvla_jax.data import instructions as instr
     from brainvla_jax.data.samples import FrameRenderer, StoreSampler
 
-    sampler = StoreSampler(store, "train", batch_size, seed=seed, fraction=fraction)
-    frames = FrameRenderer(StoreEnv.for_store(store, cfg), crop=False)
+    sampler = StoreSampler(store, split, batch_size, seed=seed, fraction=fraction)
+    frames = FrameRenderer(StoreEnv.for_store(store, cfg), crop=crop)
     strings = instr.instructions(store.dataset)
 
+    names = ("pose", "chunk", "instruction_id", "qpos", "mocap_pos")
+    pool_n = 0 if cfg is None else int(getattr(cfg, "stage_b_pool", 0) or 0)
+    if pool_n > 0:
+        # (ours) a fixed pool of pre-rendered samples (rendered 64 at a time), batches drawn from it per step
+        idx = np.random.default_rng([seed, 12345]).choice(len(sampler), min(pool_n, len(sampler)), replace=False)
+        pool = sampler.arrays(np.sort(idx), names)
+        imgs = [np.asarray(frames(pool["qpos"][i:i + 64], pool["mocap_pos"][i:i + 64]))
+                for i in range(0, len(idx), 64)]
+        pool["images"] = np.concatenate(imgs)
+
+        def batch_fn(step: int) -> dict:
+            k = np.random.default_rng([seed, int(step)]).integers(0, len(pool["images"]), batch_size)
+            return dict(images=pool["images"][k], proprio=pool["pose"][k].astype(np.float32),
+                        actions=pool["chunk"][k].astype(np.float32),
+                        instructions=[strings[i] for i in pool["instruction_id"][k]])
+
+        return batch_fn
+
     def batch_fn(step: int) -> dict:
-        b = sampler.batch(step, with_tokens=False, names=("pose", "chunk", "instruction_id", "qpos", "mocap_pos"))
+        b = sampler.batch(step, with_tokens=False, names=names)
         return dict(images=frames(b["qpos"], b["mocap_pos"]), proprio=b["pose"].astype(np.float32),
                     actions=b["chunk"].astype(np.float32), instructions=[strings[i] for i in b["instruction_id"]])
 
@@ -374,15 +396,32 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
     dev = stages.default_device()
     model, tok = stages.initial_policy(_vla_config(cfg, store), base, dev)
     scfg = StageBConfig(steps=n_steps, batch_size=cfg.stage_b_batch, lr=cfg.stage_b_lr,
-                        lora=lora, save_every=min(cfg.ckpt_every, n_steps),
+                        lora=lora, full_backbone=lora and cfg.stage_b_backbone == "full", loss=cfg.stage_b_loss,
+                        save_every=min(cfg.ckpt_every, n_steps),
                         bf16=dev.type == "cuda", dataset_name=f"brainvla_{store.dataset}")
+    eval_fn = None
+    if cfg.stage_b_eval_batches:
+        # (ours) early stopping on validation: teacher-forced L1/R² on fixed batches of each split
+        evb = {}
+        for k, split in enumerate(("train", "val", "test")):
+            try:
+                import dataclasses as _dc
+
+                bf = stage_b_batches(store, scfg.batch_size, seed=100 + k, cfg=_dc.replace(cfg, stage_b_pool=0),
+                                     split=split, crop=True)
+            except ValueError:
+                continue  # a split without samples
+            evb[split] = [bf(i) for i in range(cfg.stage_b_eval_batches)]
+        if "val" in evb:
+            eval_fn = stages.stage_b_eval_fn(tok, store.stats, evb)
     inputs = dict(preset=rundir.config_without(cfg, "stage_b_steps"), data=rundir.store_identity(store),
                   fraction=fraction)
     res = train_stage_b(model, tok, stage_b_batches(store, scfg.batch_size, fraction=fraction, cfg=cfg), store.stats, out, scfg,
-                        resume=resume, base_dir=base, progress=progress, inputs=inputs, force=force)
+                        resume=resume, base_dir=base, progress=progress, eval_fn=eval_fn,
+                        patience=cfg.stage_b_patience, inputs=inputs, force=force)
     final = Path(out) / "final"
-    if res["checkpoint"] is not None:
-        _link_final(Path(res["checkpoint"]), final)
+    if res["best_checkpoint"] is not None:
+        _link_final(Path(res["best_checkpoint"]), final)
     store.close()
     return res
 
@@ -567,9 +606,29 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     bar = tqdm(total=total, initial=start, desc=f"stage C ({objective})", disable=not progress)
     t0 = time.time()
     m = {}
+    pool = None
+    if objective != "align" and cfg.stage_b_pool > 0:
+        # (ours) the stage-B frame pool for stage C too: a fixed set of training samples rendered once (64 at a
+        # time); each step draws its batch from it and tokenises the spike windows on the fly
+        rng0 = np.random.default_rng([1, 54321])
+        pidx = np.sort(rng0.choice(len(sampler), min(cfg.stage_b_pool, len(sampler)), replace=False))
+        pa = sampler.arrays(pidx, ("qpos", "mocap_pos"))
+        pool = dict(idx=pidx, images=np.concatenate([np.asarray(frames(pa["qpos"][i:i + 64], pa["mocap_pos"][i:i + 64]))
+                                                     for i in range(0, len(pidx), 64)]))
+
+    def train_batch(step):
+        if pool is None:
+            return sampler.batch(step, names=("pose", "chunk", "instruction_id", "qpos", "mocap_pos"))
+        k = np.random.default_rng([1, int(step)]).integers(0, len(pool["idx"]), cfg.stage_c_batch)
+        idx = pool["idx"][k]
+        b = sampler.arrays(idx, ("pose", "chunk", "instruction_id"))
+        b.update(sampler.tokens(idx))
+        b["images"] = pool["images"][k]
+        return b
+
     try:
         for step in range(start, total):
-            b = sampler.batch(step, names=("pose", "chunk", "instruction_id", "qpos", "mocap_pos"))
+            b = train_batch(step)
             ids = jnp.asarray(b["instruction_id"], jnp.int32)
             enc = dict(unit=jnp.asarray(b["unit"]), time=jnp.asarray(b["time"]), type=jnp.asarray(b["type"]),
                        mask=jnp.asarray(b["mask"]), instruction_ids=ids, z_lang=lang[ids],
@@ -579,7 +638,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
                 state, mm = jstep(state, enc)
                 m = {"loss": float(mm["loss"]), "action_loss": float("nan"), "align_loss": float(mm["align_loss"])}
             else:
-                enc.update(images=frames(b["qpos"], b["mocap_pos"]), proprio=b["pose"].astype(np.float32),
+                enc.update(images=b["images"] if "images" in b else frames(b["qpos"], b["mocap_pos"]),
+                           proprio=b["pose"].astype(np.float32),
                            actions=b["chunk"].astype(np.float32))
                 params, opt_state, m = cstep(state.params, state.opt_state, enc)
                 state = state.replace(params=params, opt_state=opt_state, step=state.step + 1)
@@ -613,6 +673,41 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
                                                   best_step=es["best_step"], best_val_loss=es["best"]), lock=False)
     store.close()
     return {"step": int(state.step), "best_step": es["best_step"], "best_val_loss": es["best"], **m}
+
+
+def instruction_retrieval(cfg, store_path, encoder_dir, policy_dir, split: str = "test", n_batches: int = 16,
+                          batch_size: int = 32, seed: int = 3) -> dict:
+    """Held-out instruction retrieval from neural embeddings (issue 11): for samples of ``split``, rank every
+    instruction of the dataset by the cosine between the sample's pooled encoder output (mean over the 38
+    latents) and the instruction's language target (the frozen policy's masked-mean token embeddings).
+
+    Returns {"top1", "top5", "n", "n_instructions", "chance_top1"}; chance = 1 / number of instructions."""
+    import jax.numpy as jnp
+
+    from brainvla_jax.align import mean_over_latents
+    from brainvla_jax.data import instructions as instr
+    from brainvla_jax.data.samples import StoreSampler
+
+    store = EpisodeStore(store_path)
+    policy = load_trained_policy(policy_dir, store)
+    strings = list(instr.instructions(store.dataset))
+    lang = np.array(policy.language_targets(strings), np.float32)
+    lang /= np.linalg.norm(lang, axis=1, keepdims=True) + 1e-12
+    encode, params = load_encoder(encoder_dir, cfg, store)
+    sampler = StoreSampler(store, split, batch_size, seed=seed)
+    hits1 = hits5 = n = 0
+    for i in range(n_batches):
+        b = sampler.batch(i, names=("instruction_id",))
+        z = encode(params, jnp.asarray(b["unit"]), jnp.asarray(b["time"]), jnp.asarray(b["type"]), jnp.asarray(b["mask"]))
+        zn = np.array(mean_over_latents(z), np.float32)
+        zn /= np.linalg.norm(zn, axis=1, keepdims=True) + 1e-12
+        order = np.argsort(-(zn @ lang.T), axis=1)
+        ids = np.asarray(b["instruction_id"])
+        hits1 += int((order[:, 0] == ids).sum())
+        hits5 += int((order[:, :5] == ids[:, None]).any(1).sum())
+        n += len(ids)
+    store.close()
+    return dict(top1=hits1 / n, top5=hits5 / n, n=n, n_instructions=len(strings), chance_top1=1 / len(strings))
 
 
 def load_encoder(enc_dir, cfg, store: EpisodeStore, which: str = "best"):

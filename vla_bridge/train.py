@@ -67,17 +67,35 @@ class StageBConfig:
     seed: int = 7
     checkpoint_root: RootWeights | Literal["auto"] = "auto"
     dataset_name: str = "brainvla"
+    # (ours, tiny presets) train every backbone weight instead of LoRA: a random tiny backbone has no pretrained
+    # knowledge for LoRA to preserve, and LoRA on random weights leaves its language pathway weak (docs/method.md)
+    full_backbone: bool = False
+    # "l1": OFT's L1 on normalised actions (the paper). "mse" (ours, tiny presets): mostly-zero velocities pull an
+    # L1 model that cannot yet tell holding from moving to the conditional median 0 (R² 0); MSE's conditional
+    # mean is informative from the start (docs/method.md, "L1 vs MSE")
+    loss: Literal["l1", "mse"] = "l1"
 
     def __post_init__(self):
         for k in ("steps", "batch_size", "save_every", "log_every"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"StageBConfig.{k} must be >= 1, got {getattr(self, k)!r}.")
+        if self.full_backbone and not self.lora:
+            raise ValueError("StageBConfig: full_backbone=True trains the backbone, lora=False freezes it; pick one "
+                             "(full_backbone=True with the default lora=True means: no adapters, all weights train).")
+        if self.loss not in ("l1", "mse"):
+            raise ValueError(f"StageBConfig.loss must be 'l1' or 'mse', got {self.loss!r}.")
         if self.image_crop not in ("random", "none"):
             raise ValueError(f"StageBConfig.image_crop must be 'random' or 'none', got {self.image_crop!r}.")
 
 
-def prepare_for_stage_b(model: OFTPolicyModel, *, lora: bool = True) -> OFTPolicyModel:
-    """Freeze the backbone; add LoRA (``lora=True``) — trainable = LoRA + action head + proprio projector."""
+def prepare_for_stage_b(model: OFTPolicyModel, *, lora: bool = True, full_backbone: bool = False) -> OFTPolicyModel:
+    """Freeze the backbone; add LoRA (``lora=True``) — trainable = LoRA + action head + proprio projector.
+    ``full_backbone=True`` (ours, tiny presets): no adapters, every weight trains."""
+    if full_backbone:
+        if model.has_lora:
+            raise ValueError("full_backbone=True but the model has LoRA adapters; build a fresh policy.")
+        model.requires_grad_(True)
+        return model
     if lora and not model.has_lora:
         apply_lora(model)
     if not lora:
@@ -179,9 +197,10 @@ def _batch_tensors(batch: Mapping, act_norm: BoundsQ99, prop_norm: BoundsQ99 | N
 
 def stage_b_loss(model: OFTPolicyModel, tokenizer: PromptTokenizer, images: torch.Tensor,
                  proprio_norm: torch.Tensor | None, actions_norm: torch.Tensor, instructions, *,
-                 crop: str = "random", augment: bool = True, generator=None, autocast: bool = True
-                 ) -> torch.Tensor:
-    """L1 loss of one stage-B batch (language-conditioned), differentiable w.r.t. the trainable parameters."""
+                 crop: str = "random", augment: bool = True, generator=None, autocast: bool = True,
+                 loss: str = "l1") -> torch.Tensor:
+    """L1 (or, tiny presets, MSE; ours) loss of one stage-B batch (language-conditioned), differentiable w.r.t.
+    the trainable parameters."""
     dev = images.device
     px = preprocess_images(images, model.cfg.image_size, crop=crop if augment else "none", augment=augment,
                            generator=generator)
@@ -189,14 +208,23 @@ def stage_b_loss(model: OFTPolicyModel, tokenizer: PromptTokenizer, images: torc
     on = autocast and dev.type == "cuda"
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=on) if on else torch.autocast("cpu", enabled=False):
         pred = model(px, prompt, proprio_norm, None)
+    if loss == "mse":
+        return F.mse_loss(pred.float(), actions_norm)
     return F.l1_loss(pred.float(), actions_norm)
 
 
 def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: Callable[[int], Mapping],
                   stats: Mapping, out_dir: str | Path, cfg: StageBConfig = StageBConfig(), *,
                   resume: bool = False, base_dir: str | Path | None = None, progress: bool = True,
-                  dataset_key: str | None = None, inputs: Mapping | None = None, force: bool = False) -> dict:
-    """Run stage B; returns {"step", "loss" (last logged), "history": [(step, loss)], "checkpoint": path}.
+                  dataset_key: str | None = None, eval_fn: Callable[[OFTPolicyModel], Mapping] | None = None,
+                  patience: int | None = None, inputs: Mapping | None = None, force: bool = False) -> dict:
+    """Run stage B; returns {"step", "loss" (last logged), "history": [(step, loss)], "checkpoint": path,
+    "best_checkpoint", "best_step", "evals"}.
+
+    eval_fn (ours): called on every checkpoint step with the model (in eval mode, no grad) and returns metrics,
+    ``"val_loss"`` (lower is better) among them; rows go to ``eval.csv``. The checkpoint with the lowest
+    val_loss is ``best_checkpoint``; with ``patience`` training stops after that many evaluations without
+    improvement (early stopping on validation, as the paper does for its baselines).
 
     model: a policy on its training device (backbone typically bf16 on GPU; trainable parts are kept float32 —
     peft casts LoRA weights to float32, ours for the heads); stats: dataset statistics (dict as in
@@ -217,8 +245,29 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
                             stats=rundir.digest(stats), dataset_key=dataset_key, inputs=dict(inputs or {}))
     run = rundir.prepare_run_dir(out, fp, resume=resume, force=force, budget={"steps": cfg.steps},
                                  artifacts=("checkpoint-*", "log.csv", "final"))
-    prepare_for_stage_b(model, lora=cfg.lora)
     dev = next(model.parameters()).device
+    cks = _checkpoints(out) if run.resume else {}
+    order = sorted(cks, reverse=True)  # newest first
+    if cfg.full_backbone and order:
+        # the whole backbone trained: restore it (from the newest checkpoint that verifies) before the optimizer
+        # takes its Parameters; only that checkpoint may then restore the rest
+        from vla_bridge.checkpoint import load_backbone_weights_
+
+        kept = []
+        for s_ in order:
+            why = _check_checkpoint(cks[s_], run.run_id)
+            if why is None:
+                try:
+                    load_backbone_weights_(model.vla, cks[s_], device=dev)
+                    model.backbone.rebuild_rotary_(dev)
+                except Exception as e:  # a damaged file: any loader error means "not this one"
+                    why = f"{type(e).__name__}: {str(e).strip()[:120]}"
+            if why is None:
+                kept = [s_]
+                break
+            run.report(f"resume: skipping {cks[s_].name}: {why}")
+        order = kept
+    prepare_for_stage_b(model, lora=cfg.lora, full_backbone=cfg.full_backbone)
     for mod in (model.action_head, model.proprio_projector):
         if mod is not None:
             mod.float()
@@ -231,8 +280,7 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     step = 0
-    cks = _checkpoints(out) if run.resume else {}
-    for s_ in sorted(cks, reverse=True):  # the newest checkpoint of this run that verifies and loads
+    for s_ in order:  # the newest checkpoint of this run that verifies and loads
         last = cks[s_]
         why = _check_checkpoint(last, run.run_id)
         if why is None:
@@ -290,12 +338,39 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
                 shutil.rmtree(ck)  # an earlier save of this same step of this run
         return ck
 
+    evals, best = [], {"val_loss": None, "step": None, "checkpoint": None, "bad": 0}
+    eval_path = out / "eval.csv"
+    if step == 0 and eval_path.exists():
+        eval_path.unlink()
+
+    def evaluate(s: int, ck: Path) -> bool:
+        """Run eval_fn, log it, track the best checkpoint; True = stop early."""
+        model.eval()
+        with torch.no_grad():
+            m = dict(eval_fn(model))
+        model.train()
+        if "val_loss" not in m:
+            raise ValueError(f"eval_fn must return a dict with 'val_loss'; got keys {sorted(m)}.")
+        row = {"step": s, "train_loss": loss_v, **{k: float(v) for k, v in m.items()}}
+        evals.append(row)
+        with open(eval_path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if f.tell() == 0:
+                w.writeheader()
+            w.writerow(row)
+        v = row["val_loss"]
+        if best["val_loss"] is None or v < best["val_loss"]:
+            best.update(val_loss=v, step=s, checkpoint=ck, bad=0)
+        else:
+            best["bad"] += 1
+        return patience is not None and best["bad"] >= patience
+
     try:
         while step < cfg.steps:
             batch = batch_fn(step)
             images, pn, an, instr = _batch_tensors(batch, act_norm, prop_norm, dev, model.cfg)
             loss = stage_b_loss(model, tokenizer, images, pn, an, instr, crop=cfg.image_crop, augment=cfg.augment,
-                                generator=gen, autocast=cfg.bf16)
+                                generator=gen, autocast=cfg.bf16, loss=cfg.loss)
             if not math.isfinite(loss.item()):
                 raise FloatingPointError(f"stage B loss is {loss.item()} at step {step}; check the batch (NaN in "
                                          "actions/proprio?) or lower the learning rate.")
@@ -315,10 +390,16 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
                 logf.flush()
             if step % cfg.save_every == 0 or step == cfg.steps:
                 last_ck = save(step)
+                if eval_fn is not None and evaluate(step, last_ck):
+                    if progress:
+                        print(f"stage B: early stop at step {step} (best val_loss {best['val_loss']:.4f} at step "
+                              f"{best['step']})")
+                    break
     finally:
         bar.close()
         logf.close()
-    return {"step": step, "loss": loss_v, "history": history, "checkpoint": last_ck}
+    return {"step": step, "loss": loss_v, "history": history, "checkpoint": last_ck,
+            "best_checkpoint": best["checkpoint"] or last_ck, "best_step": best["step"], "evals": evals}
 
 
 # ---------------------------------------------------------------------------------------------------------------
