@@ -96,7 +96,7 @@ def train_and_decode(name: str, cfg, train: Sequence[dict], val: Sequence[dict],
                          batch_size=64 if size == "paper" else 32, progress=progress)
     tr = [(a["counts"], a["velocity"], a["mask"]) for a in train]
     va = [(a["counts"], a["velocity"], a["mask"]) for a in val]
-    starts = lambda a: [s for s, _ in a.get("segments", [])]  # noqa: E731
+    trials = lambda a: [tuple(ab) for ab in a.get("segments", [])]  # noqa: E731  (start, stop) episode bins
     if name == "cyclegan":
         from brainvla_jax.baselines import cyclegan as m
 
@@ -112,9 +112,9 @@ def train_and_decode(name: str, cfg, train: Sequence[dict], val: Sequence[dict],
     if name == "spint":
         from brainvla_jax.baselines import spint as m
 
-        dec, _ = m.train_spint(tr, va, size, budget.in_dir(run_dir, ""), train_anchors=[starts(a) for a in train],
-                               val_anchors=[starts(a) for a in val])
-        return {s: m.predict_spint(dec, a["counts"], anchors=starts(a) or None) for s, a in test.items()}
+        dec, _ = m.train_spint(tr, va, size, budget.in_dir(run_dir, ""), train_anchors=[trials(a) for a in train],
+                               val_anchors=[trials(a) for a in val])
+        return {s: m.predict_spint(dec, a["counts"], anchors=trials(a) or None) for s, a in test.items()}
     if name == "ndt2":
         from brainvla_jax.baselines import ndt2 as m
 

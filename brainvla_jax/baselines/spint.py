@@ -15,9 +15,12 @@ The recorded population is an **unordered set of units**; nothing depends on a u
 At test time a held-out session's embeddings come from its own calibration activity with the trained
 parameters fixed (no gradient updates): transductive use of unlabelled held-out neural data.
 
-Calibration windows (ours): C windows of ``calib_bins`` bins starting at given anchor bins — the trial
-(episode) starts when known, so that the trial-locked average reveals each unit's tuning as SPINT's
-calibration trials do — else evenly spaced over the session. Training draws the C anchors of each training
+Calibration windows (ours): C calibration trials (episodes, when their (start, stop) bins are known), each
+**time-normalised** to ``calib_bins`` points, so that the trial-locked average reveals each unit's tuning as
+SPINT's calibration trials do; else C windows of ``calib_bins`` bins (from given start bins, or evenly spaced
+over the session). The first version took the first ``calib_bins`` bins after each trial start: on the tiny D1
+store that is the pre-movement rest (|v| ~10x below its session mean), the embeddings carried no tuning and
+SPINT sat at chance (R² −0.00). Training draws the C anchors of each training
 session at random every step; validation and test use C evenly spread anchors (fixed).
 """
 
@@ -114,18 +117,37 @@ def spint_loss(model: SPINT, b: dict, key) -> tuple[jax.Array, dict]:
     return l, {"mse": l}
 
 
-def calibration_windows(z: np.ndarray, anchors: np.ndarray, Wc: int) -> np.ndarray:
-    """[C, Wc, N] windows of z [T, N] starting at ``anchors`` (clipped so that they fit; zero-padded if T < Wc)."""
+def calibration_windows(z: np.ndarray, anchors, Wc: int) -> np.ndarray:
+    """[C, Wc, N] calibration windows of z [T, N].
+
+    ``anchors`` [C] start bins: the Wc bins from each start (clipped so that they fit; zero-padded if T < Wc).
+    ``anchors`` [C, 2] (start, stop) trials: each trial **time-normalised** to Wc points, point j the mean of
+    the trial's j-th of Wc equal parts (ours: the trial-locked response of the whole trial, movement included;
+    the first Wc bins of a trial are mostly rest on the D1 store: |v| ~10x below its mean there).
+    """
     T, N = z.shape
+    a = np.asarray(anchors, int)
+    if a.ndim == 2:
+        if a.shape[1] != 2:
+            raise ValueError(f"trial anchors must be [C, 2] (start, stop); got shape {a.shape}.")
+        lo, hi = np.clip(a[:, 0], 0, T - 1), np.clip(a[:, 1], 1, T)
+        hi = np.maximum(hi, lo + 1)
+        cs = np.concatenate([np.zeros((1, N)), np.cumsum(z, 0, dtype=np.float64)])
+        edges = lo[:, None] + ((hi - lo)[:, None] * np.arange(Wc + 1)[None, :]) // Wc  # [C, Wc+1]
+        e0, e1 = edges[:, :-1], np.maximum(edges[:, 1:], edges[:, :-1] + 1)
+        e1 = np.minimum(e1, T)
+        return ((cs[e1] - cs[e0]) / np.maximum(e1 - e0, 1)[..., None]).astype(np.float32)
     zz = np.concatenate([z, np.zeros((max(0, Wc - T), N), np.float32)])
-    a = np.clip(np.asarray(anchors, int), 0, max(0, T - Wc))
+    a = np.clip(a, 0, max(0, T - Wc))
     return zz[a[:, None] + np.arange(Wc)[None, :]]
 
 
 def fixed_anchors(T: int, n: int, Wc: int, anchors=None) -> np.ndarray:
-    """n calibration anchors: evenly spread over the given trial starts, or over the session."""
+    """n calibration anchors: evenly spread over the given trials ([K] starts or [K, 2] (start, stop)), or
+    windows evenly spaced over the session."""
     if anchors is not None and len(anchors):
-        a = np.asarray(sorted(anchors), int)
+        a = np.asarray(anchors, int)
+        a = a[np.argsort(a if a.ndim == 1 else a[:, 0], kind="stable")]
         return a[np.linspace(0, len(a) - 1, n).round().astype(int)]
     return np.linspace(0, max(0, T - Wc), n).round().astype(int)
 
@@ -150,7 +172,8 @@ def train_spint(train: Sequence[tuple], val: Sequence[tuple], cfg: SPINTConfig |
 
     Args:
       train, val: lists of (counts [T, N], velocity [T, D], mask [T]) per session.
-      train_anchors, val_anchors: optional per-session trial-start bins for the calibration windows.
+      train_anchors, val_anchors: optional per-session calibration trials: [K, 2] (start, stop) bins
+        (time-normalised, preferred) or [K] start bins (windows of ``calib_bins`` from each).
     """
     cfg = spint_config(cfg) if isinstance(cfg, str) else cfg
     tr, va = binned.check_sessions(train, "train"), binned.check_sessions(val, "val")
@@ -160,9 +183,10 @@ def train_spint(train: Sequence[tuple], val: Sequence[tuple], cfg: SPINTConfig |
     ztr = [binned.zscore(c) for c, _, _ in tr]
     cand = [np.asarray(train_anchors[i], int) if train_anchors is not None and len(train_anchors[i])
             else np.arange(max(1, z.shape[0] - Wc + 1)) for i, z in enumerate(ztr)]
+    pick = lambda rng, a: a[rng.integers(0, len(a), C)]  # noqa: E731  (rows: starts or (start, stop) pairs)
 
     def calib(rng):
-        return {"calib": np.stack([calibration_windows(z, rng.choice(a, C), Wc) for z, a in zip(ztr, cand)])}
+        return {"calib": np.stack([calibration_windows(z, pick(rng, a), Wc) for z, a in zip(ztr, cand)])}
 
     model = SPINT(cfg, dtr.y.shape[1], nnx.Rngs(budget.seed))
     # validation: embeddings of each val session from its fixed calibration windows, computed in the eval
@@ -195,7 +219,8 @@ def predict_spint(dec: SPINTDecoder, counts, calib_counts=None, anchors=None, st
       counts: [T, N] binned counts to decode.
       calib_counts: unlabelled calibration counts of the session for the unit embeddings (default: ``counts``
         itself — the held-out session's own activity, transductive).
-      anchors: trial-start bins of ``calib_counts`` for the calibration windows (default: evenly spaced).
+      anchors: calibration trials of ``calib_counts``: [K, 2] (start, stop) or [K] start bins (default: evenly
+        spaced windows).
       stats: optional fixed (mean, std) z-scoring of both (default: each array's own statistics).
     """
     emb = session_embeddings(dec, counts if calib_counts is None else calib_counts, anchors, stats)
