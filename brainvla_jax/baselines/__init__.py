@@ -43,6 +43,9 @@ BASELINES: dict[str, BaselineSpec] = {s.name: s for s in (
 DEFAULT_BASELINES = ("wiener", "lstm", "poyo")
 #: The binned neural baselines of :func:`train_and_decode`.
 BINNED_BASELINES = ("cyclegan", "nomad", "spint", "ndt2", "ndt3")
+#: AdamW learning rates of the binned baselines where not the default 1e-3 (ours): the NDT3-style
+#: Transformer is still far from converged after the quickstart's 150 steps at 1e-3 (D1 val MSE 0.76).
+LEARNING_RATES = {"ndt3": 3e-3}
 #: Group names accepted by :func:`resolve_baselines`.
 GROUPS = {"all": tuple(BASELINES), "default": DEFAULT_BASELINES, "extra": BINNED_BASELINES, "none": ()}
 
@@ -93,7 +96,8 @@ def train_and_decode(name: str, cfg, train: Sequence[dict], val: Sequence[dict],
     size = "paper" if cfg.encoder == "paper" else "tiny"
     spe = None if cfg.baseline_steps_per_epoch is None else min(50, cfg.baseline_steps_per_epoch)
     budget = TrainBudget(max_epochs=cfg.baseline_epochs, patience=cfg.baseline_patience, steps_per_epoch=spe,
-                         batch_size=64 if size == "paper" else 32, progress=progress)
+                         batch_size=64 if size == "paper" else 32, lr=LEARNING_RATES.get(name, 1e-3),
+                         progress=progress)
     tr = [(a["counts"], a["velocity"], a["mask"]) for a in train]
     va = [(a["counts"], a["velocity"], a["mask"]) for a in val]
     trials = lambda a: [tuple(ab) for ab in a.get("segments", [])]  # noqa: E731  (start, stop) episode bins

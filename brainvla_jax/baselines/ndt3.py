@@ -14,13 +14,20 @@ an "NDT3-style" model trained from scratch on the training sessions. What is kep
 **Previous behaviour at evaluation** (the appendix asks to say which): the model's **own predictions**.
 Decoding streams through a segment (a test episode, or the whole session): ŷ_k is computed from the window of
 the last ``window_bins`` bins of counts and the model's own predictions ŷ_{k−W} .. ŷ_{k−1}, zero (the training
-mean) before the segment start. Training uses the recorded previous behaviour (teacher forcing) with each
-previous-behaviour input zeroed with probability ``behaviour_dropout``, and, per bin with probability
-``own_rate``, replaced by the model's own (stop-gradient) estimate from a first teacher-forced pass —
-scheduled sampling (ours, so that the model does not lean on inputs it will only see as its own estimates; with
-teacher forcing alone the fed-back stream diverged on the tiny D1 store, R² −10). Fed-back estimates are
-clipped to ±``feedback_clip`` scaled units (ours). Validation (early stopping) scores the same own-prediction
-streaming on fixed validation segments of ``val_segment`` bins (ours).
+mean) before the segment start.
+
+**Training on its own predictions** (ours). The velocities are smooth, so with the recorded previous behaviour
+as input (teacher forcing) the model learns to copy y_{t−1} and trust it far more than the neural tokens; fed
+its own, imperfect predictions the stream then drifts away (exposure bias): R² −10.5 on the tiny D1 store with
+teacher forcing, −1.5 with 50 % scheduled sampling from a teacher-forced pass. Here the previous-behaviour
+inputs of the gradient pass are what evaluation feeds: the model's **own stop-gradient predictions**, from
+``own_passes`` refinement passes over the window (pass 0 fed zeros, pass j fed pass j−1's predictions shifted
+by one bin; after j passes bin t's input has seen j rounds of feedback, as in the stream). A fraction
+``teacher_rate`` of bins (default 0) gets the recorded behaviour instead, and each input is zeroed with
+probability ``behaviour_dropout``. So the model learns how much an own estimate is worth (its errors are
+correlated with the current one's) and the loop stays stable. Fed-back estimates are clipped to
+±``feedback_clip`` scaled units. Validation (early stopping) scores the same own-prediction streaming on fixed
+validation segments of ``val_segment`` bins.
 """
 
 from __future__ import annotations
@@ -48,8 +55,9 @@ class NDT3Config:
     patch: int = 32
     window_bins: int = 50
     neural_weight: float = 1.0
-    behaviour_dropout: float = 0.5
-    own_rate: float = 0.5
+    behaviour_dropout: float = 0.0
+    teacher_rate: float = 0.0
+    own_passes: int = 2
     feedback_clip: float = 5.0
     val_segment: int = 64
     val_segments: int = 64
@@ -58,7 +66,9 @@ class NDT3Config:
         for f in ("dim", "layers", "heads", "mlp_ratio", "patch", "window_bins", "val_segment", "val_segments"):
             if int(getattr(self, f)) < 1:
                 raise ValueError(f"NDT3Config.{f} must be >= 1; got {getattr(self, f)}.")
-        for f in ("behaviour_dropout", "own_rate"):
+        if self.own_passes < 0:
+            raise ValueError(f"NDT3Config.own_passes must be >= 0; got {self.own_passes}.")
+        for f in ("behaviour_dropout", "teacher_rate"):
             if not 0 <= getattr(self, f) <= 1:
                 raise ValueError(f"NDT3Config.{f} must be in [0, 1]; got {getattr(self, f)}.")
         if self.feedback_clip <= 0:
@@ -67,7 +77,7 @@ class NDT3Config:
 
 #: "paper": 6 layers × 256, 4 heads, 1 s context; "tiny": the 2-core CPU budget (ours).
 PRESETS = {"paper": NDT3Config(),
-           "tiny": NDT3Config(dim=48, layers=2, heads=4, mlp_ratio=2, window_bins=12, val_segment=48,
+           "tiny": NDT3Config(dim=48, layers=2, heads=4, mlp_ratio=2, window_bins=8, neural_weight=0.2, val_segment=48,
                               val_segments=32)}
 
 
@@ -115,15 +125,24 @@ def _prev(y: jax.Array) -> jax.Array:
     return jnp.concatenate([jnp.zeros_like(y[:, :1]), y[:, :-1]], axis=1)
 
 
+def own_inputs(model: NDT3, z: jax.Array, n_out: int, passes: int) -> jax.Array:
+    """Previous-behaviour inputs [B, W, D] = the model's own stop-gradient predictions after ``passes``
+    refinement passes over the window (pass 0 fed zeros); zeros for ``passes == 0``."""
+    prev = jnp.zeros(z.shape[:2] + (n_out,), jnp.float32)
+    for _ in range(passes):
+        own, _ = model(z, prev)
+        prev = _prev(jax.lax.stop_gradient(jnp.clip(own, -model.cfg.feedback_clip, model.cfg.feedback_clip)))
+    return prev
+
+
 def ndt3_loss(model: NDT3, b: dict, key) -> tuple[jax.Array, dict]:
     cfg = model.cfg
     B, W, N = b["z"].shape
-    k1, k2, k3 = jax.random.split(key, 3)
-    prev = _prev(b["y"] * b["ok"][..., None])
-    if cfg.own_rate > 0:  # scheduled sampling: some previous inputs are the model's own (stopped) estimates
-        own, _ = model(b["z"], prev * (jax.random.uniform(k1, prev.shape) >= cfg.behaviour_dropout))
-        own = _prev(jax.lax.stop_gradient(jnp.clip(own, -cfg.feedback_clip, cfg.feedback_clip)))
-        prev = jnp.where(jax.random.uniform(k2, prev.shape[:2] + (1,)) < cfg.own_rate, own, prev)
+    k2, k3 = jax.random.split(key)
+    prev = own_inputs(model, b["z"], b["y"].shape[-1], cfg.own_passes)
+    if cfg.teacher_rate > 0:  # some bins get the recorded previous behaviour (teacher forcing)
+        true = _prev(b["y"] * b["ok"][..., None])
+        prev = jnp.where(jax.random.uniform(k2, prev.shape[:2] + (1,)) < cfg.teacher_rate, true, prev)
     keep = jax.random.uniform(k3, prev.shape) >= cfg.behaviour_dropout
     vel, log_rate = model(b["z"], prev * keep)
     l_vel = binned.mse_loss(vel, b)
@@ -184,8 +203,9 @@ class NDT3Decoder:
 
 def train_ndt3(train: Sequence[tuple], val: Sequence[tuple], cfg: NDT3Config | str = "paper",
                budget: TrainBudget = TrainBudget()) -> tuple[NDT3Decoder, History]:
-    """Train autoregressively (teacher forcing with behaviour dropout); early-stop on the validation
-    sessions' own-prediction streaming MSE."""
+    """Train autoregressively (next-bin Poisson + behaviour MSE, previous-behaviour inputs = own stop-gradient
+    predictions, see the module docstring); early-stop on the validation sessions' own-prediction streaming
+    MSE."""
     cfg = ndt3_config(cfg) if isinstance(cfg, str) else cfg
     tr, va = binned.check_sessions(train, "train"), binned.check_sessions(val, "val")
     y_mean, y_scale = binned.target_scaling(tr)
@@ -219,7 +239,7 @@ def predict_ndt3(dec: NDT3Decoder, counts, segments: Sequence[tuple[int, int]] |
         if not 0 <= a < b <= T:
             raise ValueError(f"segment ({a}, {b}) must satisfy 0 <= start < stop <= T={T}.")
     K = max(b - a for a, b in segs)
-    K = 1 << max(0, int(np.ceil(np.log2(K))))  # few distinct scan lengths (compile reuse; ours)
+    K = -(-K // 32) * 32  # scan lengths rounded up to 32 bins: few compiles, little padding (ours)
     z = jax.device_put(np.concatenate([np.zeros((W - 1, N), np.float32), binned.zscore(c, stats),
                                        np.zeros((K, N), np.float32)]))
     out = np.full((T, D), np.nan, np.float32)
