@@ -40,13 +40,16 @@ def _session(seed, T=800, gain=1.0):
     return _drive_to_counts(v, rng, gain), v.astype(np.float32), np.ones(T, bool)
 
 
-def _trial_session(seed, n_trials=14, L=60):
-    """Stereotyped trials (a shared velocity template + OU noise): trial-locked calibration reveals tuning."""
+def _trial_session(seed, n_trials=14, L=60, rest=24):
+    """Stereotyped trials (rest for ``rest`` bins, then a shared velocity template; + OU noise): the
+    trial-locked response of the whole trial reveals tuning, its first bins (rest) do not."""
     rng = np.random.default_rng(seed)
-    t = np.arange(L)
-    tmpl = 1.2 * np.stack([np.sin(2 * np.pi * t / L), np.sin(4 * np.pi * t / L + 1)], 1)
+    t = np.arange(L - rest)
+    tmpl = 1.2 * np.stack([np.sin(2 * np.pi * t / (L - rest)), np.sin(4 * np.pi * t / (L - rest) + 1)], 1)
+    tmpl = np.vstack([np.zeros((rest, D)), tmpl])
     v = np.tile(tmpl, (n_trials, 1)) + 0.5 * _ou(rng, n_trials * L)
-    return _drive_to_counts(v, rng), v.astype(np.float32), np.ones(n_trials * L, bool), np.arange(0, n_trials * L, L)
+    starts = np.arange(0, n_trials * L, L)
+    return _drive_to_counts(v, rng), v.astype(np.float32), np.ones(n_trials * L, bool), np.stack([starts, starts + L], 1)
 
 
 @pytest.fixture(scope="module")
@@ -239,3 +242,13 @@ def test_cli_which_and_quickstart_baselines_get_did_you_mean(tmp_path):
     r = CliRunner().invoke(app, ["quickstart", "--out", str(tmp_path / "q"), "--baselines", "al"])
     assert r.exit_code != 0 and "Did you mean 'all'" in r.output, r.output
     assert not (tmp_path / "q").exists()  # refused before anything ran
+
+
+def test_spint_calibration_trials_are_time_normalised():
+    z = np.arange(40, dtype=np.float32)[:, None] * np.ones((1, 3), np.float32)  # a ramp on 3 units
+    w = spint.calibration_windows(z, np.array([[0, 8], [10, 30]]), 4)  # two trials -> 4 points each
+    np.testing.assert_allclose(w[0, :, 0], [0.5, 2.5, 4.5, 6.5])  # means of the 4 equal parts of 0..7
+    np.testing.assert_allclose(w[1, :, 1], [12, 17, 22, 27])
+    np.testing.assert_allclose(spint.calibration_windows(z, np.array([5]), 4)[0, :, 2], [5, 6, 7, 8])  # start bins
+    with pytest.raises(ValueError, match=r"\[C, 2\]"):
+        spint.calibration_windows(z, np.zeros((2, 3), int), 4)

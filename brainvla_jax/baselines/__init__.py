@@ -44,8 +44,8 @@ DEFAULT_BASELINES = ("wiener", "lstm", "poyo")
 #: The binned neural baselines of :func:`train_and_decode`.
 BINNED_BASELINES = ("cyclegan", "nomad", "spint", "ndt2", "ndt3")
 #: AdamW learning rates of the binned baselines where not the default 1e-3 (ours): the NDT3-style
-#: Transformer is still far from converged after the quickstart's 150 steps at 1e-3 (D1 val MSE 0.76).
-LEARNING_RATES = {"ndt3": 3e-3}
+#: Transformer is far from converged after the quickstart's 150 steps at 1e-3 (tiny D1 R² 0.04 at 3e-3, 0.08 at 6e-3).
+LEARNING_RATES = {"ndt3": 6e-3}
 #: Group names accepted by :func:`resolve_baselines`.
 GROUPS = {"all": tuple(BASELINES), "default": DEFAULT_BASELINES, "extra": BINNED_BASELINES, "none": ()}
 
