@@ -49,7 +49,8 @@ def _trial_session(seed, n_trials=14, L=60, rest=24):
     tmpl = np.vstack([np.zeros((rest, D)), tmpl])
     v = np.tile(tmpl, (n_trials, 1)) + 0.5 * _ou(rng, n_trials * L)
     starts = np.arange(0, n_trials * L, L)
-    return _drive_to_counts(v, rng), v.astype(np.float32), np.ones(n_trials * L, bool), np.stack([starts, starts + L], 1)
+    return (_drive_to_counts(v, rng), v.astype(np.float32), np.ones(n_trials * L, bool),
+            np.stack([starts, starts + L], 1))
 
 
 @pytest.fixture(scope="module")
