@@ -632,6 +632,7 @@ def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, en
         maxwin = max(maxwin, _w.max_window_spikes(sp.spike_times, te))
     max_spikes = rollout.bucket(maxwin, 64)
     spec = rollout.RolloutSpec(env=env, n_units=store.n_units, max_spikes=max_spikes)
+    run = rollout.make_policy_rollout(spec, encode)  # one compile for every batch of the same shapes
     outs = []
     n_batches = (len(items) + batch_size - 1) // batch_size
     for bi in range(n_batches):
@@ -640,8 +641,7 @@ def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, en
                                          flags=flags_all[bi * batch_size:(bi + 1) * batch_size],
                                          max_spikes=max_spikes)
         batch, n_real = rollout.pad_batch(batch, batch_size if n_batches > 1 else 1)
-        o = rollout.rollout_with_policy(spec, encode, policy, enc_params, env.params,
-                                        rollout.shard_batch(batch, None), progress=progress)
+        o = run(policy, enc_params, env.params, rollout.shard_batch(batch, None), progress=progress)
         outs.append(jax_tree_numpy(o, n_real))
     L = max(o["action"].shape[1] for o in outs)
     pad = lambda x: np.pad(x, [(0, 0), (0, L - x.shape[1])] + [(0, 0)] * (x.ndim - 2),

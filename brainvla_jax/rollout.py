@@ -11,7 +11,7 @@ between policy calls — spike-window tokenisation from the episode's spike list
 env substeps — runs on the accelerator:
 
 - a pure-JAX policy runs the whole rollout as one ``lax.scan`` (:func:`make_jax_rollout`, jitted once);
-- the torch policy is called between chunks (:func:`rollout_with_policy`): two jitted functions (observe,
+- the torch policy is called between chunks (:func:`make_policy_rollout`): two jitted functions (observe,
   execute) around ``policy.infer``, arrays crossing through DLPack inside ``vla_bridge``.
 
 Non-finite actions are flagged per step (``bad``), replaced by zeros for stepping (so the batch keeps going) and
@@ -255,30 +255,51 @@ def make_jax_rollout(spec: RolloutSpec, encode: Callable | None, policy_apply: C
     return jax.jit(rollout, in_shardings=(rep, rep, rep, data), out_shardings=data)
 
 
-def rollout_with_policy(spec: RolloutSpec, encode: Callable | None, policy, enc_params, env_params,
-                        batch: EpisodeBatch, progress: bool = False):
-    """Causal rollout with a host-called policy (``policy.infer(obs) -> chunk``), e.g. the torch VLA.
+def make_policy_rollout(spec: RolloutSpec, encode: Callable | None, mesh: Mesh | None = None):
+    """A causal rollout for a host-called policy (``policy.infer(obs) -> chunk``), e.g. the torch VLA.
 
-    Observation and execution are jitted once each; the only host round-trip is the policy call between
-    chunks (DLPack zero-copy on GPU). Returns the same dict as :func:`make_jax_rollout`'s function.
+    Observation, execution and reset are jitted once here: create it once per evaluation and call the
+    returned ``run(policy, enc_params, env_params, batch, progress=False)`` for every batch, so batches of
+    the same shapes share one compile. The only host round-trip is the policy call between chunks (DLPack
+    zero-copy on GPU). With ``mesh``, pass a batch sharded by ``shard_batch(batch, mesh)``: the parameters are
+    replicated, the episodes (and the policy's chunks) split over the "data" axis.
+    Returns the same dict as :func:`make_jax_rollout`'s function.
     """
     observe = jax.jit(observe_fn(spec, encode))
     execute = jax.jit(execute_fn(spec))
     reset = jax.jit(lambda p, init: jax.vmap(lambda i: spec.env.reset(p, i))(init))
-    state = reset(env_params, batch.init)
-    outs = []
-    it = range(batch.n_queries)
-    if progress:
-        from tqdm.auto import tqdm
-        it = tqdm(it, desc="rollout queries", leave=False)
-    for q in it:
-        qa = jnp.int32(q)
-        obs = observe(enc_params, env_params, batch, state, qa)
-        chunk = jnp.asarray(policy.infer(obs), jnp.float32)
-        state, out = execute(env_params, batch, state, chunk, qa)
-        outs.append(out)
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
-    return _stack_outputs(stacked)
+    rep = None if mesh is None else NamedSharding(mesh, P())
+    data = None if mesh is None else NamedSharding(mesh, P("data"))
+
+    def run(policy, enc_params, env_params, batch: EpisodeBatch, progress: bool = False):
+        if mesh is not None:
+            enc_params, env_params = jax.device_put((enc_params, env_params), rep)
+        state = reset(env_params, batch.init)
+        outs = []
+        it = range(batch.n_queries)
+        if progress:
+            from tqdm.auto import tqdm
+            it = tqdm(it, desc="rollout queries", leave=False)
+        for q in it:
+            qa = jnp.int32(q)
+            obs = observe(enc_params, env_params, batch, state, qa)
+            chunk = jnp.asarray(policy.infer(obs), jnp.float32)
+            if mesh is not None:
+                chunk = jax.device_put(chunk, data)
+            state, out = execute(env_params, batch, state, chunk, qa)
+            outs.append(out)
+        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+        return _stack_outputs(stacked)
+
+    run.observe, run.execute, run.reset = observe, execute, reset
+    return run
+
+
+def rollout_with_policy(spec: RolloutSpec, encode: Callable | None, policy, enc_params, env_params,
+                        batch: EpisodeBatch, progress: bool = False):
+    """One batch through :func:`make_policy_rollout` (compiles per call: prefer ``make_policy_rollout`` in
+    loops over batches)."""
+    return make_policy_rollout(spec, encode)(policy, enc_params, env_params, batch, progress=progress)
 
 
 def make_open_loop_replay(spec: RolloutSpec):
