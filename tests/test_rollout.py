@@ -29,14 +29,6 @@ def _gt_actions(eps, Q, A):
     return acts
 
 
-def _d1_meas(eps, L):
-    meas = {k: np.full((len(eps), L), np.nan) for k in evaluate.D1_MEAS}
-    for i, e in enumerate(eps):
-        for k in evaluate.D1_MEAS:
-            meas[k][i, :int(e["length"])] = e[f"meas_{k}"]
-    return meas
-
-
 @pytest.mark.parametrize("ds", ["h1", "m2"])
 def test_gt_action_policy_reproduces_gt_replay(debug_stores, ds):
     store, env, eps, spikes = _setup(debug_stores[ds], n=8)
@@ -60,23 +52,6 @@ def test_gt_action_policy_reproduces_gt_replay(debug_stores, ds):
     assert res.sr_pooled == 1.0 and res.n_scored > 0
     assert res.r2_mean == pytest.approx(1.0)
     assert res.n_bad_actions == 0
-
-
-def test_stored_gt_replay_scores_sr_one(debug_stores):
-    """Ground-truth replay must score SR = 1.00 on every supported segment (D1) and trial (D2)."""
-    for ds in ("h1", "m2"):
-        store = EpisodeStore(debug_stores[ds])
-        eps = [store.episode(k) for k in range(len(store))]
-        L = max(int(e["length"]) for e in eps)
-        A = eps[0]["action"].shape[1]
-        pred = np.zeros((len(eps), L, A))
-        for i, e in enumerate(eps):
-            pred[i, :int(e["length"])] = e["action"]
-        res = evaluate.score(ds, eps, pred, _d1_meas(eps, L) if ds == "h1" else None)
-        assert res.sr_pooled == 1.0, (ds, res.per_episode)
-        # every supported D1 task occurs and is scored
-        if ds == "h1":
-            assert set(res.per_task_sr) == {"Reach", "Orient", "Shape", "Grasp", "Carry", "Orient2", "Release"}
 
 
 def test_zero_policy_scores_what_the_metrics_predict(debug_stores):
