@@ -39,3 +39,17 @@ def debug_stores(tmp_path_factory):
         for ds in ("h1", "m2"):
             out[ds] = pipeline.build_store(root / "data", ds, root / f"{ds}.h5", progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def debug_policy_m2(debug_stores, tmp_path_factory):
+    """A stage B policy (debug-d2 preset, 2 steps) on the debug M2 store, trained once per test session."""
+    import numpy as np
+
+    from brainvla_jax import pipeline
+    from brainvla_jax.config import get_pipeline
+
+    out = tmp_path_factory.mktemp("policy_m2")
+    res = pipeline.train_policy(get_pipeline("debug-d2"), debug_stores["m2"], out, steps=2, progress=False)
+    assert res["step"] == 2 and np.isfinite(res["loss"])
+    return out

@@ -11,12 +11,8 @@ from brainvla_jax.config import get_pipeline
 
 
 @pytest.fixture(scope="module")
-def policy_dir(debug_stores, tmp_path_factory):
-    cfg = get_pipeline("debug-d2")
-    out = tmp_path_factory.mktemp("policy")
-    res = pipeline.train_policy(cfg, debug_stores["m2"], out, steps=2, progress=False)
-    assert res["step"] == 2 and np.isfinite(res["loss"])
-    return out
+def policy_dir(debug_policy_m2):
+    return debug_policy_m2  # conftest: trained once per session, shared with test_stage_c
 
 
 def _params(run_dir, cfg, store_path):
