@@ -53,3 +53,21 @@ def debug_policy_m2(debug_stores, tmp_path_factory):
     res = pipeline.train_policy(get_pipeline("debug-d2"), debug_stores["m2"], out, steps=2, progress=False)
     assert res["step"] == 2 and np.isfinite(res["loss"])
     return out
+
+
+_DESELECTED = []
+
+
+def pytest_deselected(items):
+    _DESELECTED.extend(items)
+
+
+@pytest.fixture(scope="session")
+def collected_suite(request):
+    """(number of collected tests, whether that is the whole tests/ suite: every test file, nothing deselected)."""
+    from pathlib import Path
+
+    items = request.session.items
+    files = {Path(str(i.fspath)).name for i in items}
+    every = {p.name for p in Path(__file__).parent.glob("test_*.py")}
+    return len(items), (not _DESELECTED and every <= files)

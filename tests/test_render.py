@@ -3,6 +3,7 @@
 observation transform, and compile counts."""
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -32,9 +33,15 @@ def _gl_error():
 
 
 def _need_gl():
+    """Skip (with the reason) on a machine without headless GL; in CI (``CI`` set to true/1, as ``.ci/run``
+    does) the OpenGL parity tests must run, so a missing context is a failure there."""
     err = _gl_error()
     if err is not None:
-        pytest.skip(f"no headless OpenGL context could be created (MUJOCO_GL=egl/osmesa): {err}")
+        msg = f"no headless OpenGL context could be created (MUJOCO_GL=egl/osmesa): {err}"
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(f"{msg}. CI must run the OpenGL parity tests: install the headless GL packages "
+                        "(scripts/setup.sh) or fix MUJOCO_GL.", pytrace=False)
+        pytest.skip(msg)
 
 
 @functools.lru_cache(maxsize=None)
