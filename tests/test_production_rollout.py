@@ -242,3 +242,28 @@ def test_production_rollout_sharded_equals_unsharded(d2):
                                rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(np.asarray(sh["meas"]["x"])[:n_real], np.asarray(one["meas"]["x"])[:n_real],
                                atol=1e-6)
+
+
+def test_query_instruction_ids_follow_the_bins(debug_stores):
+    """Oracle conditioning: each query carries its bin's instruction; gaps (-1) take the last one, else the next."""
+    with EpisodeStore(debug_stores["h1"]) as store:
+        eps = [store.episode(k) for k in range(min(6, len(store)))]
+    assert any((e["bin_instruction_id"] < 0).any() for e in eps)  # the gap rule is exercised
+    batch, _ = rollout.pack_episodes(eps, {e["session"]: _Spikes() for e in eps}, lambda e: np.zeros(1))
+    got = np.asarray(batch.instruction_ids)
+    for i, e in enumerate(eps):
+        ids = np.asarray(e["bin_instruction_id"])
+        for q in range(got.shape[1]):
+            b = min(8 * q, len(ids) - 1)
+            before, after = ids[:b + 1][ids[:b + 1] >= 0], ids[b:][ids[b:] >= 0]
+            want = before[-1] if len(before) else after[0]
+            assert got[i, q] == want, (i, q)
+    assert len(np.unique(got)) > 2
+
+
+class _Spikes:
+    """A session with no spikes on a 20 ms grid long enough for any debug episode."""
+
+    spike_times = np.zeros(0)
+    spike_units = np.zeros(0, np.int32)
+    bin_end = np.arange(1, 100_000) * 0.02
