@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import re
 
+import pytest
 import torch
 from safetensors.torch import save_file
 
@@ -52,7 +53,10 @@ def test_hand_written_openvla_directory_loads_exactly(tmp_path):
     (d / "model.safetensors.index.json").write_text(json.dumps({"metadata": {"total_size": total},
                                                                "weight_map": weight_map}))
     tok.save(d)
-    loaded = load_openvla_dir(d).vla
+    try:
+        loaded = load_openvla_dir(d).vla
+    except ValueError as e:  # the loader's own "does not match" error: the released layout was not understood
+        pytest.fail(f"a directory in the released OpenVLA layout did not load: {e}")
     ref = model.backbone.state_dict()
     got = loaded.state_dict()
     assert set(got) == set(ref)

@@ -259,6 +259,12 @@ def test_query_instruction_ids_follow_the_bins(debug_stores):
             want = before[-1] if len(before) else after[0]
             assert got[i, q] == want, (i, q)
     assert len(np.unique(got)) > 2
+    # a designed episode: a gap before the first segment, between segments and after the last
+    ids = np.array([-1] * 5 + [3] * 10 + [-1] * 12 + [5] * 9 + [-1] * 20)
+    ep = dict(length=len(ids), session="s", start_bin=0, bin_instruction_id=ids)
+    b, _ = rollout.pack_episodes([ep], {"s": _Spikes()}, lambda e: np.zeros(1))
+    # query bins 0, 8, 16, 24, 32, 40, 48, then past the end (the last bin's carried id)
+    np.testing.assert_array_equal(np.asarray(b.instruction_ids)[0], [3, 3, 3, 3, 5, 5, 5, 5])
 
 
 class _Spikes:

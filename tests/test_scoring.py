@@ -169,3 +169,22 @@ def test_baseline_replay_of_zero_velocities_scores_the_hand_computed_sr(debug_st
     sr, n = metrics.pooled_success_rate(hand)
     assert res.sr_pooled == pytest.approx(sr) and res.n_scored == n
     assert n > 0 and sr < 1.0, (sr, n)  # staying still does not solve the tasks
+
+
+def test_r2_and_success_read_only_the_eval_mask_bins():
+    """R² is computed over the eval-mask bins: garbage outside the mask changes nothing."""
+    rng = np.random.default_rng(0)
+    eps, preds = [], []
+    for k in range(4):
+        n = 40
+        y = rng.normal(size=(n, 2)).astype(np.float32) * 0.01
+        mask = np.ones(n, bool)
+        mask[:10] = False  # e.g. the first bins of a trial outside FALCON's eval mask
+        eps.append(dict(session=f"s{k % 2}", trial=k, length=n, action=y, eval_mask=mask,
+                        init_pose=np.array([0.5, 0.5], np.float32), goal=np.array([0.5, 0.5], np.float32)))
+        p = y.astype(np.float64).copy()
+        p[~mask] += 5.0
+        preds.append(p)
+    res = evaluate.score("m2", eps, np.stack(preds))
+    assert res.r2_mean == pytest.approx(1.0) and res.r2_std == pytest.approx(0.0)
+    assert all(v["n_bins"] == 60 for v in res.per_session.values())
