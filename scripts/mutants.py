@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -152,6 +151,19 @@ MUTANTS: list[Mutant] = [
 ]
 
 
+# pytest plugin written into the copy: "<phase>:<final exception type>" of every failing test
+_PLUGIN = '''import os
+
+
+def pytest_runtest_logreport(report):
+    if report.failed:
+        crash = getattr(report.longrepr, "reprcrash", None)
+        kind = crash.message.split(":")[0].split()[0] if crash is not None and crash.message else "?"
+        with open(os.environ["MUTANT_FAILURES"], "a") as f:
+            f.write(f"{report.when}:{kind}\\n")
+'''
+
+
 def _copy_tree(dst: Path) -> None:
     files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
                            capture_output=True).stdout.decode().split("\0")
@@ -179,25 +191,26 @@ def run_one(m: Mutant, timeout: int, python: str, cache: Path) -> dict:
         dst = Path(tmp)
         _copy_tree(dst)
         _apply(dst, m)
+        (dst / "_mutant_plugin.py").write_text(_PLUGIN)
+        record = dst / "_mutant_failures.txt"
         env = dict(os.environ, PYTHONPATH=str(dst), BRAINVLA_JAX_CACHE=str(cache), MUJOCO_GL="egl",
-                   PYTHONDONTWRITEBYTECODE="1")
-        cmd = [python, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *m.tests]
+                   PYTHONDONTWRITEBYTECODE="1", MUTANT_FAILURES=str(record))
+        cmd = [python, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-p", "_mutant_plugin", *m.tests]
         try:
             p = subprocess.run(cmd, cwd=dst, env=env, capture_output=True, text=True, timeout=timeout)
             out, rc = p.stdout + p.stderr, p.returncode
         except subprocess.TimeoutExpired as e:
             out, rc = (e.stdout or b"").decode(errors="replace") if isinstance(e.stdout, bytes) else (e.stdout or ""), None
+        crashes = record.read_text().split() if record.exists() else []
     # pytest exit codes: 0 all passed, 1 some failed, 2 interrupted, 3 internal error, 4 usage, 5 none collected
     fate = {0: "survived", 1: "killed"}.get(rc, "timeout" if rc is None else f"error (rc {rc})")
     summary = [ln for ln in out.splitlines() if ln.startswith("FAILED ")]
     failed = [ln.split(" ")[1] for ln in summary]
-    # a kill must come from an assertion on the property, not an incidental crash: the exceptions raised in
-    # the failing tests ("E   SomeError: ...") must all be assertion failures
-    kinds = set(re.findall(r"^E\s+([A-Za-z_][\w.]*(?:Error|Exception|Failed))\b", out, flags=re.M))
-    if any(re.match(r"^E\s+assert ", ln) for ln in out.splitlines()):
-        kinds.add("AssertionError")
-    if fate == "killed" and (not kinds or not kinds <= {"AssertionError", "Failed"}):
-        fate = f"crashed ({', '.join(sorted(kinds)) or 'no assertion'})"
+    # a kill must come from an assertion on the property, not an incidental crash: the final exception of
+    # every failing test (recorded by the plugin below) must be an assertion failure, raised in the test body
+    kinds = set(crashes)
+    if fate == "killed" and (not kinds or not kinds <= {"call:AssertionError", "call:assert", "call:Failed"}):
+        fate = f"crashed ({', '.join(sorted(kinds)) or 'no failure recorded'})"
     return dict(name=m.name, fate=fate, seconds=round(time.time() - t0), failed=failed, tail=out[-1500:])
 
 
