@@ -179,11 +179,12 @@ def torch_policy_rollouts(a, store, env, eps, spikes, encode, eparams, ecfg):
         batch = batch.replace(t_end=np.asarray(batch.t_end)[:, :Q], instruction_ids=np.asarray(batch.instruction_ids)[:, :Q])
         spec = rollout.RolloutSpec(env=env, n_units=store.n_units, max_spikes=maxsp)
         db = rollout.shard_batch(batch, None)
-        rollout.rollout_with_policy(spec, enc_fn, pol, p, env.params, db)  # warm-up (compiles, cuDNN autotune)
+        run = rollout.make_policy_rollout(spec, enc_fn)  # jitted once; the timed call reuses the compiles
+        run(pol, p, env.params, db)  # warm-up (compiles, cuDNN autotune)
         if dev.type == "cuda":
             torch.cuda.synchronize()
         t0 = _t.perf_counter()
-        out = rollout.rollout_with_policy(spec, enc_fn, pol, p, env.params, db)
+        out = run(pol, p, env.params, db)
         jax.block_until_ready(out)
         if dev.type == "cuda":
             torch.cuda.synchronize()
