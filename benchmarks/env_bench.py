@@ -189,13 +189,9 @@ def bench_renderer_all_cores(scene, frames_per_proc, procs):
 
 
 def _gl_available():
-    try:
-        m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='0.1'/></worldbody></mujoco>")
-        r = mujoco.Renderer(m, 8, 8)
-        r.close()
-        return True, ""
-    except Exception as e:  # noqa: BLE001
-        return False, f"{type(e).__name__}: {e}"
+    from brainvla_jax.envs import gl_backend
+
+    return gl_backend.gl_status()  # the same probe as the library's GL backend (in its GL process)
 
 
 def _fmt(x):
