@@ -84,7 +84,10 @@ def _n_servers() -> int:
     """GL processes a batch is split across: ``BRAINVLA_GL_PROCS``, default one per CPU core up to 4 (Mesa's
     rasteriser is partly serial: two processes drew 1.4x the frames of one on 2 cores, env_bench)."""
     v = os.environ.get("BRAINVLA_GL_PROCS", "")
-    n = int(v) if v.strip() else min(4, os.cpu_count() or 1)
+    try:
+        n = int(v) if v.strip() else min(4, os.cpu_count() or 1)
+    except ValueError:
+        n = 0
     if n < 1:
         raise ValueError(f"BRAINVLA_GL_PROCS={v!r}: expected a positive number of GL processes")
     return n
@@ -92,15 +95,17 @@ def _n_servers() -> int:
 
 _SERVERS: list[_Server] = []
 _POOL: concurrent.futures.ThreadPoolExecutor | None = None
+_SERVERS_LOCK = threading.Lock()
 
 
 def _servers(n: int) -> list[_Server]:
     global _POOL
-    while len(_SERVERS) < n:
-        _SERVERS.append(_Server())
-    if n > 1 and _POOL is None:
-        _POOL = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="brainvla-gl")
-    return _SERVERS[:n]
+    with _SERVERS_LOCK:  # first calls may come from several XLA threads at once
+        while len(_SERVERS) < n:
+            _SERVERS.append(_Server())
+        if n > 1 and _POOL is None:
+            _POOL = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="brainvla-gl")
+        return _SERVERS[:n]
 
 
 def default_backend() -> str:
