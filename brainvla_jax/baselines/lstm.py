@@ -27,6 +27,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from brainvla_jax.baselines.binned import check_sessions
 from brainvla_jax.baselines.wiener import zscore_stats
 
 
@@ -106,21 +107,12 @@ class LSTMState:
 def _prepare(sessions: Sequence[tuple], W: int, name: str):
     """Concatenate z-scored sessions with W−1 zero rows before each; return Z, Y and sample rows."""
     Zs, Ys, rows, off = [], [], [], 0
-    for i, item in enumerate(sessions):
-        if not isinstance(item, (tuple, list)) or len(item) not in (2, 3):
-            raise ValueError(f"{name}[{i}] must be (counts [T, N], velocity [T, D]) or (counts, velocity, mask [T]).")
-        c = np.asarray(item[0], np.float64)
-        v = np.asarray(item[1], np.float32)
-        m = np.ones(c.shape[0], bool) if len(item) == 2 or item[2] is None else np.asarray(item[2], bool)
-        if c.ndim != 2 or v.ndim != 2 or v.shape[0] != c.shape[0] or m.shape != (c.shape[0],):
-            raise ValueError(f"{name}[{i}]: expected counts [T, N], velocity [T, D], mask [T]; got {c.shape}, "
-                             f"{v.shape}, {m.shape}.")
+    for c, v, m in check_sessions(sessions, name):  # validated; m already excludes non-finite velocity
         mu, sd = zscore_stats(c)
         z = ((c - mu) / sd).astype(np.float32)
         Zs += [np.zeros((W - 1, c.shape[1]), np.float32), z]
         Ys += [np.zeros((W - 1, v.shape[1]), np.float32), np.nan_to_num(v)]
-        ok = m & np.all(np.isfinite(v), axis=1)
-        rows.append(off + W - 1 + np.flatnonzero(ok))
+        rows.append(off + W - 1 + np.flatnonzero(m))
         off += W - 1 + c.shape[0]
     Z, Y = np.concatenate(Zs), np.concatenate(Ys)
     return Z, Y, np.concatenate(rows).astype(np.int32)
