@@ -10,29 +10,30 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from brainvla_jax.envs import core, d1_hand, d2_fingers
+import brainvla_jax.envs as envs
+from brainvla_jax.envs import base, d1_hand, d2_fingers
 
 B = 16  # vmap batch (XLA:CPU deadlock note in platform.md: keep <= 64)
 
 
 @functools.lru_cache(maxsize=None)
 def params(scene, mode="kinematic"):
-    return core.make_params(scene, mode)
+    return envs.make_params(scene, mode)
 
 
 @functools.lru_cache(maxsize=None)
 def jit_reset():
-    return jax.jit(core.reset)
+    return jax.jit(envs.reset)
 
 
 @functools.lru_cache(maxsize=None)
 def jit_step():
-    return jax.jit(core.step)
+    return jax.jit(envs.step)
 
 
 @functools.lru_cache(maxsize=None)
 def jit_chunk():
-    return jax.jit(core.step_chunk)
+    return jax.jit(envs.step_chunk)
 
 
 def _init(scene, pose0, item=(0.05, 0.15, 1.006), target=(-0.05, 0.15, 1.02), goal=(0.5, 0.5)):
@@ -136,11 +137,11 @@ def _rollout_fn(scene, mode):
     p = params(scene, mode)
 
     def one(init, actions):
-        s = core.reset(p, init)
+        s = envs.reset(p, init)
 
         def body(s, a):
-            s = core.step(p, s, a)
-            return s, (s.qpos, core.measurements(p, s), core.proprio(p, s))
+            s = envs.step(p, s, a)
+            return s, (s.qpos, envs.measurements(p, s), envs.proprio(p, s))
 
         return jax.lax.scan(body, s, actions)
 
@@ -203,7 +204,7 @@ def test_mjx_kinematics_matches_mujoco(scene):
 
     @jax.jit
     def fk(q, mp):
-        d = jax.vmap(lambda a, b: mjx.camlight(p.model, core.kinematics(p, a, b)))(q, mp)
+        d = jax.vmap(lambda a, b: mjx.camlight(p.model, base.kinematics(p, a, b)))(q, mp)
         return d.site_xpos, d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat
 
     site, gpos, gmat, cpos, cmat = map(np.asarray, fk(jnp.asarray(qpos), jnp.asarray(mocap)))
@@ -235,7 +236,7 @@ def test_step_chunk_equals_eight_single_steps():
         s = s0
         for k in range(8):
             s = jit_step()(p, s, acts[k])
-            for key, v in core.measurements(p, s).items():
+            for key, v in envs.measurements(p, s).items():
                 np.testing.assert_allclose(meas[key][k], v, atol=1e-6)
         for a, b in zip(jax.tree_util.tree_leaves(sc), jax.tree_util.tree_leaves(s)):
             np.testing.assert_allclose(a, b, atol=1e-6)
@@ -262,14 +263,14 @@ def test_joint_clipping_and_pose_semantics():
     s2 = jit_step()(p2, s2, jnp.asarray([-0.25, 0.25]))
     np.testing.assert_allclose(s2.pose, [0.75, 0.25])
     np.testing.assert_allclose(s2.qpos, [0.75 * 1.35, 0.25 * 1.35], atol=1e-6)
-    np.testing.assert_allclose(core.measurements(p2, s2)["x"], [0.75, 0.25])
-    np.testing.assert_allclose(core.proprio(p2, s2), [0.75, 0.25])
+    np.testing.assert_allclose(envs.measurements(p2, s2)["x"], [0.75, 0.25])
+    np.testing.assert_allclose(envs.proprio(p2, s2), [0.75, 0.25])
 
 
 @jax.jit
 def _ref_point_jit(p, pose):
-    q = core.joint_targets(p, pose)
-    return core.kinematics(p, q, p.data0.mocap_pos).site_xpos[p.ref_site]
+    q = base.joint_targets(p, pose)
+    return base.kinematics(p, q, p.data0.mocap_pos).site_xpos[p.ref_site]
 
 
 def _ref_point(p, pose):
@@ -283,7 +284,7 @@ def test_attach_follow_release():
     item = ref0 + np.float32([0.03, 0.0, 0.0])  # within the 0.065 grasp distance
     s = jit_reset()(p, d1_hand.make_init(pose0, item, (0.0, 0.0, 0.0)))
     assert not bool(s.attached)
-    m = core.measurements(p, s)
+    m = envs.measurements(p, s)
     assert float(m["d_item"]) == pytest.approx(0.03, abs=1e-5)
     close = np.zeros(7, np.float32)
     close[4] = 0.35  # pinch 0.35 -> 0.7 over two steps
@@ -297,7 +298,7 @@ def test_attach_follow_release():
     for _ in range(3):
         s = jit_step()(p, s, move)
     np.testing.assert_allclose(s.mocap_pos[p.item_mocap], item + 3 * move[:3], atol=1e-5)  # follows, offset kept
-    assert float(core.measurements(p, s)["d_item"]) == pytest.approx(0.03, abs=1e-5)
+    assert float(envs.measurements(p, s)["d_item"]) == pytest.approx(0.03, abs=1e-5)
     # scoop alone also holds it (closure = max(pinch, scoop)); then release below 0.6
     swap = np.zeros(7, np.float32)
     swap[4], swap[5] = -0.5, 0.65
@@ -310,7 +311,7 @@ def test_attach_follow_release():
     held = np.asarray(s.mocap_pos[p.item_mocap])
     s = jit_step()(p, s, move)
     np.testing.assert_allclose(s.mocap_pos[p.item_mocap], held)  # stays where it was released
-    assert float(core.measurements(p, s)["d_item"]) > 0.05
+    assert float(envs.measurements(p, s)["d_item"]) > 0.05
 
 
 def test_no_attach_when_far_or_open():
@@ -331,10 +332,10 @@ def test_d1_measurements_are_recorded_units_and_target_point():
     pose0 = np.float32([0.1, -0.1, 0.05, 4.0, 0.3, 0.2, -2.0])  # roll 4.0 is beyond the hinge range
     src, tgt = d1_hand.board_locations()
     s = jit_reset()(p, d1_hand.make_init(pose0, tgt[1], tgt[1]))
-    m = core.measurements(p, s)
+    m = envs.measurements(p, s)
     assert float(m["d_target"]) == pytest.approx(0.0, abs=1e-6)
     assert [float(m[k]) for k in ("roll", "pinch", "scoop", "thumb")] == pytest.approx([4.0, 0.3, 0.2, -2.0])
-    np.testing.assert_allclose(core.proprio(p, s), pose0)
+    np.testing.assert_allclose(envs.proprio(p, s), pose0)
     # the green disc is drawn under the target point: resting item on the board's target disc
     np.testing.assert_allclose(s.mocap_pos[p.target_mocap][2], tgt[1][2] - d1_hand.TARGET_DROP, atol=1e-6)
     assert float(tgt[1][2] - d1_hand.TARGET_DROP) == pytest.approx(0.95 + 0.01 + 0.001 + 0.006, abs=1e-5)
@@ -348,7 +349,7 @@ def test_d2_targets_at_fingertips_for_goal():
     s = jit_reset()(p, d2_fingers.make_init([0.5, 0.5], goal))
     s = jit_step()(p, s, jnp.asarray(goal - 0.5))
     np.testing.assert_allclose(s.pose, goal, atol=1e-6)
-    d = core.kinematics(p, s.qpos, s.mocap_pos)
+    d = base.kinematics(p, s.qpos, s.mocap_pos)
     tips = np.asarray(d.site_xpos)[list(p.tip_sites)]
     np.testing.assert_allclose(s.mocap_pos, tips, atol=1e-5)
 
@@ -357,13 +358,13 @@ def test_bad_inputs_raise_value_error():
     p = params("d1")
     s = jit_reset()(p, _init("d1", np.zeros(7)))
     with pytest.raises(ValueError, match="last dimension 7"):
-        core.step(p, s, jnp.zeros(2))
+        envs.step(p, s, jnp.zeros(2))
     with pytest.raises(ValueError, match="actions"):
-        core.step_chunk(p, s, jnp.zeros(7))
-    with pytest.raises(ValueError, match="unknown scene"):
-        core.make_params("d3")
+        envs.step_chunk(p, s, jnp.zeros(7))
+    with pytest.raises(ValueError, match=r"Scene 'd3' not found\. Available: d1, d2; did you mean 'd\d'"):
+        envs.make_params("d3")
     with pytest.raises(ValueError, match="unknown mode"):
-        core.make_params("d1", "dynamic")
+        envs.make_params("d1", "dynamic")
     with pytest.raises(ValueError, match=r"positions \[n, 7\]"):
         d1_hand.fit_pose_map(np.zeros((10, 2)))
 
@@ -454,3 +455,34 @@ def test_placement_from_replay_free_and_snapped():
     np.testing.assert_allclose(item3, g2, atol=1e-5)
     with pytest.raises(ValueError, match="carry_end"):
         d1_hand.placement_from_replay(p, poses, ge, len(poses))
+
+
+# ------------------------------------------------------------------ scene registry
+
+
+def test_registry_names_scenes_and_rejects_unknown_with_a_suggestion():
+    assert sorted(envs.SCENES) == ["d1", "d2"]
+    assert envs.get_scene("D1") is d1_hand.SCENE and envs.get_scene("d2") is d2_fingers.SCENE
+    with pytest.raises(ValueError, match=r"Scene 'hand' not found\. Available: d1, d2$"):
+        envs.get_scene("hand")
+    with pytest.raises(ValueError, match="did you mean 'd1'"):
+        envs.get_scene("d1x")
+
+
+@pytest.mark.parametrize("name", sorted(envs.SCENES))
+def test_every_registered_scene_dispatches_to_its_own_functions(name):
+    sc = envs.get_scene(name)
+    p = sc.make_params()
+    assert p.scene == name and p.dim == sc.dim and envs.scene_of(p) is sc
+    s = jit_reset()(p, _init(name, np.full(sc.dim, 0.5, np.float32)))
+    s, meas = jit_chunk()(p, s, jnp.full((8, sc.dim), 0.01, jnp.float32))
+    assert all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(meas))
+    assert jax.tree.structure(s) == jax.tree.structure(sc.reset(p, _init(name, np.zeros(sc.dim, np.float32))))
+
+
+def test_d2_carries_no_d1_fields():
+    p, init = params("d2"), _init("d2", np.zeros(2))
+    s = jit_reset()(p, init)
+    for obj, d1_only in ((p, ("target_drop", "grasp_dist", "attach_closure", "ref_site")),
+                         (init, ("item_pos", "target_pos")), (s, ("attached", "offset", "hand_ref"))):
+        assert not any(hasattr(obj, f) for f in d1_only), type(obj).__name__

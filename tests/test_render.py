@@ -11,7 +11,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from brainvla_jax.envs import core, d1_hand, d2_fingers
+import brainvla_jax.envs as envs
+from brainvla_jax.envs import base, d1_hand, d2_fingers, sim
 from brainvla_jax.envs import render as R
 
 N_STATES = 20  # random states per scene for the OpenGL parity test
@@ -47,12 +48,12 @@ def _need_gl():
 @functools.lru_cache(maxsize=None)
 def _params(scene):
     if scene == "d1":  # identity pose map: random poses are joint coordinates
-        return d1_hand.make_params(pose_map=core.PoseMap(scale=jnp.ones(7), offset=jnp.zeros(7)))
+        return d1_hand.make_params(pose_map=base.PoseMap(scale=jnp.ones(7), offset=jnp.zeros(7)))
     return d2_fingers.make_params()
 
 
 def _mj(scene, offsamples=0):
-    return (d1_hand.mj_model if scene == "d1" else d2_fingers.mj_model)(offsamples)
+    return envs.get_scene(scene).mj_model(offsamples)
 
 
 @functools.lru_cache(maxsize=None)
@@ -72,7 +73,7 @@ def _states(scene, n=N_STATES, seed=0):
         inits = jax.vmap(d1_hand.make_init)(jnp.asarray(pose), jnp.asarray(item), jnp.asarray(target))
     else:
         inits = jax.vmap(d2_fingers.make_init)(jnp.asarray(rng.uniform(0, 1, (n, 2))), jnp.asarray(rng.uniform(0, 1, (n, 2))))
-    return jax.jit(jax.vmap(core.reset, in_axes=(None, 0)))(p, inits)
+    return jax.jit(jax.vmap(envs.reset, in_axes=(None, 0)))(p, inits)
 
 
 @functools.lru_cache(maxsize=None)
@@ -107,7 +108,7 @@ def test_ray_geometry_matches_mj_multiray(scene, camera):
     @jax.jit
     def geo(states):
         def one(s):
-            d = core.render_data(p, s)
+            d = base.render_data(p, s)
             return R.trace(rp, d.geom_xpos, d.geom_xmat, d.cam_xpos[rp.cam_id], d.cam_xmat[rp.cam_id]) + (
                 d.cam_xpos[rp.cam_id],
                 d.cam_xmat[rp.cam_id],
@@ -291,16 +292,17 @@ def test_observe_shape_and_no_recompile():
     scene = "d2"
     p = _params(scene)
     rp = R.scene_render_params(scene, "front", backend="jax")  # the ray caster's observe
-    obs = jax.jit(jax.vmap(R.observe, in_axes=(None, None, 0)))
+    sp = sim.SimParams(env=p, render=rp)
+    obs = jax.jit(jax.vmap(sim.observe, in_axes=(None, 0)))
     states = jax.tree_util.tree_map(lambda x: x[:4], _states(scene))
     host = jax.tree_util.tree_map(np.asarray, states)
-    o1 = obs(p, rp, jax.device_put(host, jax.devices()[0]))
+    o1 = obs(sp, jax.device_put(host, jax.devices()[0]))
     assert o1.shape == (4, 224, 224, 3) and o1.dtype == jnp.uint8
-    stepped = jax.jit(jax.vmap(core.step, in_axes=(None, 0, 0)))(p, states, jnp.full((4, 2), 0.05))
-    o2 = obs(p, rp, stepped)
+    stepped = jax.jit(jax.vmap(envs.step, in_axes=(None, 0, 0)))(p, states, jnp.full((4, 2), 0.05))
+    o2 = obs(sp, stepped)
     assert obs._cache_size() == 1
     assert not np.array_equal(np.asarray(o1), np.asarray(o2))  # the fingers moved
-    o3 = obs(p, rp, host)  # uncommitted host input: one more compile (JAX behaviour)
+    o3 = obs(sp, host)  # uncommitted host input: one more compile (JAX behaviour)
     assert obs._cache_size() == 2
     np.testing.assert_array_equal(np.asarray(o1), np.asarray(o3))
     # observe == observation_transform(render at 256)
@@ -313,7 +315,7 @@ def test_render_batch_chunked_equals_vmapped():
     p = _params(scene)
     rp = R.scene_render_params(scene, "front", 32, 32, backend="jax")
     states = jax.tree_util.tree_map(lambda x: x[:6], _states(scene))
-    d = jax.jit(jax.vmap(core.render_data, in_axes=(None, 0)))(p, states)
+    d = jax.jit(jax.vmap(base.render_data, in_axes=(None, 0)))(p, states)
     cam = rp.cam_id
     args = (d.geom_xpos, d.geom_xmat, d.cam_xpos[:, cam], d.cam_xmat[:, cam])
     a = jax.jit(lambda *x: R.render_batch(rp, *x))(*args)

@@ -27,22 +27,33 @@ Ours (the paper is silent; all documented here):
   * Scene lights: the default headlight (ambient 0.1, diffuse 0.4) and one directional top light
     (diffuse 0.5), no shadows and no specular (matte), so the JAX ray caster reproduces
     MuJoCo's renderer; contacts disabled (``<flag contact="disable"/>``, contype = conaffinity = 0) and
-    limit constraints disabled (targets are clipped instead, see ``core``).
+    limit constraints disabled (targets are clipped instead, see ``base``).
   * Velocity actuators on all 7 joints (kv = 30, ctrlrange [-8, 8]; light hand, density 100) for
     the ``actuated`` mode.
+
+Env (pure, one world; see ``base``): pose [7] = (tx, ty, tz, rx, g1 pinch, g2 scoop, g3 thumb) in RECORDED
+units, the unclipped running sum of the actions from the recorded initial pose. Joint targets =
+clip(scale * pose + offset, lo, hi) with the fitted ``PoseMap`` (``fit_pose_map``). The active item (mocap)
+attaches to the hand while the closure max(pinch, scoop) >= 0.6 and the hand reference point is within
+``grasp_dist`` = 0.065 of the item, keeping the offset it had at the attach moment **(ours: no snap, so the
+item never jumps)**; when the closure drops below 0.6 it detaches and stays where it is. The same rule is
+applied at ``reset`` **(ours)**. Measurements: ``d_item`` (hand reference point <-> item), ``d_target``
+(item <-> target point), ``roll``, ``pinch``, ``scoop``, ``thumb`` (recorded-unit pose[3..6]). Proprio: the
+pose [7] (recorded units).
 """
 
 from __future__ import annotations
 
 import functools
 
+import flax.struct as struct
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
 
-from brainvla_jax.envs import core
+from brainvla_jax.envs import base
 
 DIM_NAMES = ("tx", "ty", "tz", "rx", "g1", "g2", "g3")
 JOINT_NAMES = ("tx", "ty", "tz", "roll", "pinch", "scoop", "thumb")
@@ -213,14 +224,14 @@ def board_locations() -> tuple[np.ndarray, np.ndarray]:
     return src.copy(), tgt.copy()
 
 
-def default_pose_map() -> core.PoseMap:
+def default_pose_map() -> base.PoseMap:
     """Recorded pose 0 -> the centre of each joint's target sub-range, unit scale (before fitting)."""
-    return core.PoseMap(
+    return base.PoseMap(
         scale=jnp.ones(7, jnp.float32), offset=jnp.asarray(TARGET_RANGES.mean(1).astype(np.float32))
     )
 
 
-def fit_pose_map(positions, lo_pct: float = 1.0, hi_pct: float = 99.0) -> core.PoseMap:
+def fit_pose_map(positions, lo_pct: float = 1.0, hi_pct: float = 99.0) -> base.PoseMap:
     """Fit the per-dimension affine map from recorded pose units to joint coordinates (ours).
 
     Each recorded dim's [lo_pct, hi_pct] percentile interval (over training sessions) is mapped onto
@@ -255,18 +266,107 @@ def fit_pose_map(positions, lo_pct: float = 1.0, hi_pct: float = 99.0) -> core.P
         else:
             scale[i] = (t_hi[i] - t_lo[i]) / span
             offset[i] = t_lo[i] - scale[i] * p_lo[i]
-    return core.PoseMap(scale=jnp.asarray(scale, jnp.float32), offset=jnp.asarray(offset, jnp.float32))
+    return base.PoseMap(scale=jnp.asarray(scale, jnp.float32), offset=jnp.asarray(offset, jnp.float32))
+
+
+@struct.dataclass(kw_only=True)
+class D1Params(base.EnvParams):
+    """D1 params: the shared ones plus the item/target rule's constants."""
+
+    target_drop: jax.Array  # float32 [3] target disc centre = target point + target_drop
+    grasp_dist: jax.Array  # float32 [] attach distance (0.065)
+    attach_closure: jax.Array  # float32 [] closure needed to attach (0.6)
+    release_closure: jax.Array  # float32 [] closure below which the item detaches (0.6)
+    ref_site: int = struct.field(pytree_node=False, default=-1)  # hand reference site id
+
+
+@struct.dataclass(kw_only=True)
+class D1Init(base.EnvInit):
+    """pose0 [7] recorded units; item_pos [3] item centre (world); target_pos [3] target point = where the
+    item centre is when it rests on the target (the disc is drawn ``target_drop`` below it)."""
+
+    item_pos: jax.Array
+    target_pos: jax.Array
+
+
+@struct.dataclass(kw_only=True)
+class D1State(base.EnvState):
+    """pose: recorded-unit pose [7] (unclipped); mocap_pos: (item, target disc)."""
+
+    attached: jax.Array  # bool []  item attached to the hand
+    offset: jax.Array  # float32 [3] item - hand reference point at the attach moment
+    hand_ref: jax.Array  # float32 [3] hand reference point (world) in this state
+
+
+def _attach(params: D1Params, pose, ref, mocap_pos, attached, offset):
+    """The attach/detach rule; returns (mocap_pos, attached, offset)."""
+    item = mocap_pos[params.item_mocap]
+    closure = jnp.maximum(pose[4], pose[5])
+    near = jnp.linalg.norm(ref - item) <= params.grasp_dist
+    attach_now = (~attached) & (closure >= params.attach_closure) & near
+    release_now = attached & (closure < params.release_closure)
+    attached_new = (attached & ~release_now) | attach_now
+    offset = jnp.where(attach_now, item - ref, offset)
+    item_new = jnp.where(attached_new, ref + offset, item)
+    return mocap_pos.at[params.item_mocap].set(item_new), attached_new, offset
+
+
+def reset(params: D1Params, init: D1Init) -> D1State:
+    """Initial state of one episode (see ``D1Init``)."""
+    D = params.dim
+    base.check_vec("init.pose0", init.pose0, D)
+    f32 = jnp.float32
+    pose = jnp.asarray(init.pose0, f32)
+    qpos = jnp.asarray(params.data0.qpos).at[:D].set(base.joint_targets(params, pose))
+    mocap = jnp.asarray(params.data0.mocap_pos)
+    mocap = mocap.at[params.item_mocap].set(jnp.asarray(init.item_pos, f32))
+    mocap = mocap.at[params.target_mocap].set(jnp.asarray(init.target_pos, f32) + params.target_drop)
+    ref = base.kinematics(params, qpos, mocap).site_xpos[params.ref_site]
+    mocap, attached, offset = _attach(params, pose, ref, mocap, jnp.array(False), jnp.zeros(3, f32))
+    return D1State(pose=pose, qpos=qpos.astype(f32), qvel=jnp.zeros(params.model.nv, f32),
+                   mocap_pos=mocap.astype(f32), attached=attached, offset=offset, hand_ref=ref.astype(f32),
+                   t=jnp.array(0, jnp.int32))
+
+
+def step(params: D1Params, state: D1State, action) -> D1State:
+    """Advance one world by one 20 ms bin. action: float [7] recorded-unit velocity."""
+    base.check_vec("action", action, params.dim)
+    pose = state.pose + jnp.asarray(action, jnp.float32)
+    qpos, qvel = base.track(params, state, base.joint_targets(params, pose))
+    ref = base.kinematics(params, qpos, state.mocap_pos).site_xpos[params.ref_site]
+    mocap, attached, offset = _attach(params, pose, ref, state.mocap_pos, state.attached, state.offset)
+    return D1State(pose=pose, qpos=qpos, qvel=qvel, mocap_pos=mocap, attached=attached, offset=offset,
+                   hand_ref=ref, t=state.t + 1)
+
+
+def proprio(params: D1Params, state: D1State):
+    """Proprioceptive state [7]: the pose (recorded units)."""
+    return state.pose
+
+
+def measurements(params: D1Params, state: D1State) -> dict:
+    """Per-state scalars of the D1 success criteria."""
+    item = state.mocap_pos[params.item_mocap]
+    target = state.mocap_pos[params.target_mocap] - params.target_drop
+    return {
+        "d_item": jnp.linalg.norm(state.hand_ref - item),
+        "d_target": jnp.linalg.norm(item - target),
+        "roll": state.pose[3],
+        "pinch": state.pose[4],
+        "scoop": state.pose[5],
+        "thumb": state.pose[6],
+    }
 
 
 def make_params(
-    mode: core.Mode = "kinematic",
-    pose_map: core.PoseMap | None = None,
+    mode: base.Mode = "kinematic",
+    pose_map: base.PoseMap | None = None,
     grasp_dist: float = GRASP_DIST,
     attach_closure: float = CLOSURE_THRESHOLD,
     release_closure: float = CLOSURE_THRESHOLD,
-) -> core.EnvParams:
-    """EnvParams for D1 (mode ``"kinematic"`` or ``"actuated"``; ``pose_map`` from ``fit_pose_map``)."""
-    core.check_mode(mode)
+) -> D1Params:
+    """D1Params for D1 (mode ``"kinematic"`` or ``"actuated"``; ``pose_map`` from ``fit_pose_map``)."""
+    base.check_mode(mode)
     m = mj_model()
     pm = default_pose_map() if pose_map is None else pose_map
     if np.shape(pm.scale) != (7,) or np.shape(pm.offset) != (7,):
@@ -277,10 +377,10 @@ def make_params(
         raise RuntimeError("D1 MJCF joint order must match the pose order")
     mocap = lambda n: int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)])  # noqa: E731
     f = lambda x: jnp.asarray(np.asarray(x, np.float32))  # noqa: E731
-    return core.EnvParams(
+    return D1Params(
         model=mx,
         data0=mjx.make_data(mx, impl="jax"),
-        pose_map=core.PoseMap(scale=f(pm.scale), offset=f(pm.offset)),
+        pose_map=base.PoseMap(scale=f(pm.scale), offset=f(pm.offset)),
         jnt_lo=f(m.jnt_range[jid, 0]),
         jnt_hi=f(m.jnt_range[jid, 1]),
         ctrl_lo=f(m.actuator_ctrlrange[:, 0]),
@@ -298,10 +398,10 @@ def make_params(
     )
 
 
-def make_init(pose0, item_pos, target_pos) -> core.EnvInit:
-    """EnvInit for one D1 episode: pose0 [7] recorded units, item_pos [3], target_pos [3] (world)."""
+def make_init(pose0, item_pos, target_pos) -> D1Init:
+    """D1Init for one episode: pose0 [7] recorded units, item_pos [3], target_pos [3] (world)."""
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    return core.EnvInit(pose0=f(pose0), item_pos=f(item_pos), target_pos=f(target_pos), goal=jnp.zeros(7, jnp.float32))
+    return D1Init(pose0=f(pose0), item_pos=f(item_pos), target_pos=f(target_pos))
 
 
 def snap(point, locations, tol: float):
@@ -313,11 +413,11 @@ def snap(point, locations, tol: float):
 
 
 @jax.jit
-def _replay(params: core.EnvParams, init: core.EnvInit, actions):
-    s0 = core.reset(params, init)
+def _replay(params: D1Params, init: D1Init, actions):
+    s0 = reset(params, init)
 
     def body(s, a):
-        s = core.step(params, s, a)
+        s = step(params, s, a)
         return s, (s.hand_ref, s.mocap_pos[params.item_mocap], s.attached)
 
     _, (ref, item, att) = jax.lax.scan(body, s0, actions)
@@ -328,7 +428,7 @@ def _replay(params: core.EnvParams, init: core.EnvInit, actions):
     )
 
 
-def replay(params: core.EnvParams, poses, item_pos, target_pos):
+def replay(params: D1Params, poses, item_pos, target_pos):
     """Replay a recorded pose sequence [T, 7] (actions = its differences) from ``reset``.
 
     Returns numpy (hand_ref [T, 3], item [T, 3], attached [T]) of the states 0..T-1. The sequence is
@@ -346,7 +446,7 @@ def replay(params: core.EnvParams, poses, item_pos, target_pos):
     return np.asarray(ref)[:T], np.asarray(item)[:T], np.asarray(att)[:T]
 
 
-def placement_from_replay(params: core.EnvParams, poses, grasp_end: int, carry_end: int, snap_tol: float = 0.03):
+def placement_from_replay(params: D1Params, poses, grasp_end: int, carry_end: int, snap_tol: float = 0.03):
     """Place the active item and target of a trial from its ground-truth replay (ours, spec).
 
     H1 records no object positions. The item goes where the GT hand reference point is at the end
@@ -362,8 +462,8 @@ def placement_from_replay(params: core.EnvParams, poses, grasp_end: int, carry_e
     Returns:
       (item_pos [3], target_pos [3]) numpy float32, world coordinates, for ``make_init``.
     """
-    if params.scene != "d1":
-        raise ValueError(f"placement_from_replay is for the D1 scene, got params.scene={params.scene!r}")
+    if not isinstance(params, D1Params):
+        raise ValueError(f"placement_from_replay is for the D1 scene (D1Params), got {type(params).__name__}")
     poses = np.asarray(poses, np.float32)
     T = poses.shape[0] if poses.ndim == 2 else 0
     for name, k in (("grasp_end", grasp_end), ("carry_end", carry_end)):
@@ -377,3 +477,13 @@ def placement_from_replay(params: core.EnvParams, poses, grasp_end: int, carry_e
     end = item[int(carry_end)] if att[int(carry_end)] else ref[int(carry_end)]
     target_pos, _ = snap(end, tgt, snap_tol)
     return item_pos.astype(np.float32), target_pos.astype(np.float32)
+
+
+def episode_init(ep) -> D1Init:
+    """The init of a store episode (keys init_pose, item_pos, target_pos)."""
+    return make_init(ep["init_pose"], ep["item_pos"], ep["target_pos"])
+
+
+SCENE = base.Scene(name="d1", dim=7, joint_names=JOINT_NAMES,
+                   fits_pose_map=True, make_params=make_params, episode_init=episode_init, reset=reset, step=step,
+                   proprio=proprio, measurements=measurements, mj_model=mj_model, mjcf=mjcf)

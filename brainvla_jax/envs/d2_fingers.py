@@ -16,21 +16,29 @@ child body ``palm_frame``; the camera target stays the paper's ``hand`` body) so
 stand side by side yet their flexion shows in the ``front`` view; the MRS fingertip site is the
 ring fingertip (the group's centre); a floor plane and a back wall as backdrop; camera fovy 45
 (MuJoCo's default); matte lighting (headlight + one directional light, no shadows, no specular);
-contacts and limit constraints disabled (targets are clipped, see ``core``). Targets: the spheres
+contacts and limit constraints disabled (targets are clipped, see ``base``). Targets: the spheres
 are placed at the fingertip positions the fingers have at joint = 1.35 * tgt_loc (kinematics at
 ``reset``).
+
+Env (pure, one world; see ``base``): pose [2] = x, normalised finger positions; x_{t+1} = clip(x_t + v_t,
+0, 1) per bin (equal to the D2 success integration of the metrics; the paper's replay clips the cumulative
+sum once, which differs once the sum leaves [0, 1] and comes back), joints = 1.35 * x. Measurements and
+proprio: x [2] (in ``actuated`` mode the x of the actual joints). D2 has no item, attach rule or hand
+reference point: its params / init / state carry none of D1's fields.
 """
 
 from __future__ import annotations
 
 import functools
 
+import flax.struct as struct
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
 
-from brainvla_jax.envs import core
+from brainvla_jax.envs import base
 
 DIM_NAMES = ("index", "mrs")
 JOINT_NAMES = ("index", "mrs")
@@ -124,26 +132,77 @@ def mj_model(offsamples: int | None = None) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(mjcf(offsamples))
 
 
-def make_params(mode: core.Mode = "kinematic") -> core.EnvParams:
-    """EnvParams for D2 (joints = 1.35 * x, ``mode`` ``"kinematic"`` or ``"actuated"``)."""
-    core.check_mode(mode)
+@struct.dataclass(kw_only=True)
+class D2Params(base.EnvParams):
+    """D2 params: the shared ones plus the fingertip sites that place the target spheres."""
+
+    tip_sites: tuple = struct.field(pytree_node=False, default=())  # (index_tip, mrs_tip) site ids
+
+
+@struct.dataclass(kw_only=True)
+class D2Init(base.EnvInit):
+    """pose0 [2] initial x (clipped to [0, 1] at reset); goal [2] target location (normalised, ``tgt_loc``)."""
+
+    goal: jax.Array
+
+
+@struct.dataclass(kw_only=True)
+class D2State(base.EnvState):
+    """pose: commanded x [2] in [0, 1]; mocap_pos: (index target, MRS target)."""
+
+
+def reset(params: D2Params, init: D2Init) -> D2State:
+    """Initial state of one trial: fingers at clip(x0, 0, 1), target spheres at the goal's fingertips."""
+    D = params.dim
+    base.check_vec("init.pose0", init.pose0, D)
+    f32 = jnp.float32
+    pose = jnp.clip(jnp.asarray(init.pose0, f32), 0.0, 1.0)
+    qpos = jnp.asarray(params.data0.qpos).at[:D].set(base.joint_targets(params, pose))
+    goal_q = jnp.asarray(params.data0.qpos).at[:D].set(base.joint_targets(params, jnp.clip(init.goal, 0.0, 1.0)))
+    d = base.kinematics(params, goal_q, params.data0.mocap_pos)
+    mocap = jnp.asarray(params.data0.mocap_pos)
+    mocap = mocap.at[params.item_mocap].set(d.site_xpos[params.tip_sites[0]])
+    mocap = mocap.at[params.target_mocap].set(d.site_xpos[params.tip_sites[1]])
+    return D2State(pose=pose, qpos=qpos.astype(f32), qvel=jnp.zeros(params.model.nv, f32),
+                   mocap_pos=mocap.astype(f32), t=jnp.array(0, jnp.int32))
+
+
+def step(params: D2Params, state: D2State, action) -> D2State:
+    """Advance one world by one 20 ms bin. action: float [2] dx."""
+    base.check_vec("action", action, params.dim)
+    pose = jnp.clip(state.pose + jnp.asarray(action, jnp.float32), 0.0, 1.0)
+    qpos, qvel = base.track(params, state, base.joint_targets(params, pose))
+    return D2State(pose=pose, qpos=qpos, qvel=qvel, mocap_pos=state.mocap_pos, t=state.t + 1)
+
+
+def proprio(params: D2Params, state: D2State):
+    """Proprioceptive x [2]: the commanded x; in actuated mode the x of the actual joints."""
+    if params.mode == "actuated":
+        return (state.qpos[: params.dim] - params.pose_map.offset) / params.pose_map.scale
+    return state.pose
+
+
+def measurements(params: D2Params, state: D2State) -> dict:
+    """Per-state quantities of the D2 success criterion: x [2]."""
+    return {"x": proprio(params, state)}
+
+
+def make_params(mode: base.Mode = "kinematic") -> D2Params:
+    """D2Params for D2 (joints = 1.35 * x, ``mode`` ``"kinematic"`` or ``"actuated"``)."""
+    base.check_mode(mode)
     m = mj_model()
     mx = mjx.put_model(m, impl="jax")
     site = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n)  # noqa: E731
     mocap = lambda n: int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)])  # noqa: E731
     f = lambda x: jnp.asarray(np.asarray(x, np.float32))  # noqa: E731
-    return core.EnvParams(
+    return D2Params(
         model=mx,
         data0=mjx.make_data(mx, impl="jax"),
-        pose_map=core.PoseMap(scale=f([SCALE, SCALE]), offset=f([0.0, 0.0])),
+        pose_map=base.PoseMap(scale=f([SCALE, SCALE]), offset=f([0.0, 0.0])),
         jnt_lo=f([JOINT_RANGE[0]] * 2),
         jnt_hi=f([JOINT_RANGE[1]] * 2),
         ctrl_lo=f(m.actuator_ctrlrange[:, 0]),
         ctrl_hi=f(m.actuator_ctrlrange[:, 1]),
-        target_drop=f([0.0, 0.0, 0.0]),
-        grasp_dist=f(0.0),
-        attach_closure=f(np.inf),
-        release_closure=f(np.inf),
         scene="d2",
         mode=mode,
         dim=2,
@@ -153,8 +212,17 @@ def make_params(mode: core.Mode = "kinematic") -> core.EnvParams:
     )
 
 
-def make_init(x0, goal) -> core.EnvInit:
-    """EnvInit for one D2 trial: x0 [2] initial normalised position, goal [2] (``tgt_loc``)."""
+def make_init(x0, goal) -> D2Init:
+    """D2Init for one trial: x0 [2] initial normalised position, goal [2] (``tgt_loc``)."""
     f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    z = jnp.zeros(3, jnp.float32)
-    return core.EnvInit(pose0=f(x0), item_pos=z, target_pos=z, goal=f(goal))
+    return D2Init(pose0=f(x0), goal=f(goal))
+
+
+def episode_init(ep) -> D2Init:
+    """The init of a store episode (keys init_pose, goal)."""
+    return make_init(ep["init_pose"], ep["goal"])
+
+
+SCENE = base.Scene(name="d2", dim=2, joint_names=JOINT_NAMES,
+                   fits_pose_map=False, make_params=make_params, episode_init=episode_init, reset=reset, step=step,
+                   proprio=proprio, measurements=measurements, mj_model=mj_model, mjcf=mjcf)

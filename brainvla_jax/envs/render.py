@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from brainvla_jax.envs import gl_backend
+from brainvla_jax.envs import base, gl_backend
 
 # MuJoCo geom type ids (mjtGeom).
 PLANE, HFIELD, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX = 0, 1, 2, 3, 4, 5, 6
@@ -503,10 +503,7 @@ def _qpos_renderer(mjcf_xml: str, camera, height: int, width: int):
     d0 = mjx.make_data(m, impl="jax")
 
     def one(qpos, mocap_pos):
-        d = d0.replace(qpos=qpos, mocap_pos=mocap_pos)
-        d = mjx.kinematics(m, d)
-        d = mjx.camlight(m, d)
-        return render_data(rp, d)
+        return render_data(rp, base.model_camera_data(m, d0, qpos, mocap_pos))
 
     return mjm, jax.jit(jax.vmap(one))
 
@@ -570,33 +567,27 @@ def gl_render_qpos(mj_model: mujoco.MjModel, qpos, mocap_pos, camera="front", he
 
 
 # ---------------------------------------------------------------------------------------------
-# Environment observations.
+# Environment observations: THE render chain (kinematics -> camera/light -> ray cast -> crop). Rollouts,
+# training frames (data.samples.FrameRenderer) and the render command all go through ``render_state`` /
+# ``envs.sim.observe``.
 
 
 def scene_render_params(scene: str, camera: str = "front", height: int = RENDER_SIZE, width: int = RENDER_SIZE,
                         backend: str | None = None):
-    """``make_render_params`` for the project's scenes ``"d1"`` / ``"d2"``; ``backend`` defaults to
+    """``make_render_params`` for a registered scene (``"d1"`` / ``"d2"``); ``backend`` defaults to
     ``BRAINVLA_RENDERER`` or ``"auto"`` (MuJoCo's renderer on CPU-only hosts with GL, else the ray caster)."""
-    from brainvla_jax.envs import d1_hand, d2_fingers
+    from brainvla_jax.envs import registry
 
-    models = {"d1": d1_hand.mj_model, "d2": d2_fingers.mj_model}
-    if scene not in models:
-        raise ValueError(f"unknown scene {scene!r}; expected one of {tuple(models)}")
-    return make_render_params(models[scene](), camera, height, width,
+    return make_render_params(registry.get_scene(scene).mj_model(), camera, height, width,
                               backend=gl_backend.default_backend() if backend is None else backend)
 
 
-def render_state(env_params, rparams: RenderParams, state):
-    """Render one env state (kinematics + camlight in MJX, then ray cast): (rgb [H,W,3], seg [H,W])."""
-    from brainvla_jax.envs import core
+def render_qpos_state(env_params: base.EnvParams, rparams: RenderParams, qpos, mocap_pos):
+    """Render one world at (qpos [nq], mocap_pos [nmocap, 3]): kinematics + camlight in MJX, then ray cast
+    (or the GL backend). Returns (rgb uint8 [H, W, 3], seg int32 [H, W])."""
+    return render_data(rparams, base.camera_data(env_params, qpos, mocap_pos))
 
-    return render_data(rparams, core.render_data(env_params, state))
 
-
-def observe(env_params, rparams: RenderParams, state):
-    """The policy's image of one env state: render (normally 256x256) + ``observation_transform``.
-
-    Returns uint8 [224, 224, 3]. Vmappable over ``state``.
-    """
-    rgb, _ = render_state(env_params, rparams, state)
-    return observation_transform(rgb)
+def render_state(env_params: base.EnvParams, rparams: RenderParams, state: base.EnvState):
+    """Render one env state: (rgb [H,W,3], seg [H,W]). Vmappable over ``state``."""
+    return render_qpos_state(env_params, rparams, state.qpos, state.mocap_pos)
