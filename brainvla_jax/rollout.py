@@ -30,6 +30,8 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from brainvla_jax.data import windows
+from brainvla_jax.envs.base import EnvInit
+from brainvla_jax.envs.sim import Env
 from brainvla_jax.policy import Observation, apply_modality_flags
 
 WINDOW = 1.0
@@ -44,7 +46,7 @@ class EpisodeBatch:
     which keeps 1 ms spike resolution in float32 for sessions of any length.
     """
 
-    init: Any                 # per-episode env init pytree, leading axis E
+    init: EnvInit             # per-episode env init (the scene's EnvInit subclass), leading axis E
     length: jax.Array         # int32 [E] bins in the episode
     t_end: jax.Array          # float32 [E, Q] window end of each query (relative)
     spike_times: jax.Array    # float32 [E, S] (relative, sorted, padding = +inf)
@@ -165,7 +167,8 @@ def pad_batch(batch: EpisodeBatch, multiple: int) -> tuple[EpisodeBatch, int]:
 class RolloutSpec:
     """Static parts of a rollout: the env, the renderer and the token budget."""
 
-    env: Any                  # brainvla_jax.envs scene object (reset / step_chunk / proprio / observe)
+    env: Env                  # the scene + renderer (envs.make_env / datasets.store_env); its SimParams are the
+                              # ``env_params`` argument of the rollout functions
     n_units: int
     max_spikes: int
     chunk: int = 8

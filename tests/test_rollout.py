@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from brainvla_jax import evaluate, pipeline, rollout
+from brainvla_jax import datasets, envs, evaluate, rollout
 from brainvla_jax.data.episodes import EpisodeStore
 from brainvla_jax.policy import Observation
 
@@ -14,7 +14,8 @@ RENDER, OBS = 64, 56  # small frames: these tests check the protocol, not image 
 
 def _setup(path, n=None):
     store = EpisodeStore(path)
-    env = pipeline.StoreEnv.for_store(store, render_size=RENDER, obs_size=OBS)
+    env = datasets.store_env(store, render_size=RENDER, obs_size=OBS)
+    assert isinstance(env, envs.Env) and isinstance(env.params, envs.SimParams)
     ids = np.arange(len(store)) if n is None else np.arange(min(n, len(store)))
     eps = [store.episode(int(k)) for k in ids]
     spikes = {s: store.session_spikes(s) for s in {e["session"] for e in eps}}
@@ -37,7 +38,7 @@ def test_gt_action_policy_reproduces_gt_replay(debug_stores, ds):
     fn = rollout.make_jax_rollout(spec, None, rollout.replay_apply)
     A = eps[0]["action"].shape[1]
     out = fn(None, jnp.asarray(_gt_actions(eps, batch.n_queries, A)), env.params, rollout.shard_batch(batch, None))
-    meas = pipeline.rollout_meas(ds, jax.tree.map(np.asarray, out["meas"]))
+    meas = datasets.get_dataset(ds).store_meas(jax.tree.map(np.asarray, out["meas"]))
     # the simulated measurements equal the stored GT replay bin for bin
     for i, e in enumerate(eps):
         n = int(e["length"])
@@ -46,7 +47,7 @@ def test_gt_action_policy_reproduces_gt_replay(debug_stores, ds):
     # the open-loop replay (no rendering, no encoder) gives the same simulated measurements
     rep = rollout.make_open_loop_replay(spec)(env.params, jnp.asarray(_gt_actions(eps, batch.n_queries, A)),
                                              rollout.shard_batch(batch, None))
-    for k, v in pipeline.rollout_meas(ds, jax.tree.map(np.asarray, rep["meas"])).items():
+    for k, v in datasets.get_dataset(ds).store_meas(jax.tree.map(np.asarray, rep["meas"])).items():
         np.testing.assert_array_equal(v, meas[k])
     res = evaluate.score(ds, eps, np.asarray(out["action"]), meas, method="gt")
     assert res.sr_pooled == 1.0 and res.n_scored > 0
@@ -155,6 +156,42 @@ def test_second_rollout_of_same_shape_compiles_nothing(debug_stores):
     b2 = rollout.shard_batch(batch.replace(flags=np.zeros_like(np.asarray(batch.flags))), None)
     jax.block_until_ready(fn(jnp.float32(0.5), jnp.float32(1.0), env.params, b2))
     assert fn._cache_size() == n0 == 1
+
+
+class _HostPolicy:
+    """A host-called policy (``infer(obs) -> chunk``, like the torch VLA): _ChunkPolicy evaluated eagerly."""
+
+    def __init__(self, params):
+        self.params, self.calls = params, 0
+
+    def infer(self, obs):
+        self.calls += 1
+        return np.asarray(_ChunkPolicy.apply(self.params, obs, None))
+
+
+def test_second_policy_rollout_of_same_bucket_compiles_nothing(debug_stores):
+    """make_policy_rollout jits reset/observe/execute once: a second batch of the same bucket (other episodes'
+    values, other flags, other encoder params) reuses every program, and the result matches the JAX rollout."""
+    store, env, eps, spikes = _setup(debug_stores["m2"], n=8)
+    b1, maxsp = rollout.pack_episodes(eps[:4], spikes, env.make_init)
+    b2, _ = rollout.pack_episodes(eps[4:8], spikes, env.make_init, max_spikes=maxsp,
+                                  flags=np.array([[1, 0, 1]] * 4, np.float32), min_queries=b1.n_queries)
+    assert b2.n_queries == b1.n_queries and b2.spike_times.shape == b1.spike_times.shape
+    spec = rollout.RolloutSpec(env=env, n_units=store.n_units, max_spikes=maxsp)
+    run = rollout.make_policy_rollout(spec, _encode)
+    jitted = {"reset": run.reset, "observe": run.observe, "execute": run.execute}
+    pol = _HostPolicy(jnp.float32(2.0))
+    o1 = run(pol, jnp.float32(1.0), env.params, rollout.shard_batch(b1, None))
+    sizes = {k: f._cache_size() for k, f in jitted.items()}
+    assert sizes == {"reset": 1, "observe": 1, "execute": 1}
+    assert pol.calls == b1.n_queries
+    o2 = run(pol, jnp.float32(0.5), env.params, rollout.shard_batch(b2, None))
+    assert {k: f._cache_size() for k, f in jitted.items()} == sizes
+    assert np.isfinite(np.asarray(o2["action"])).all() and not np.array_equal(o1["action"], o2["action"])
+    # the host-policy rollout is the same program as the JAX rollout, just split at the policy call
+    ref = rollout.make_jax_rollout(spec, _encode, _ChunkPolicy.apply)(jnp.float32(1.0), jnp.float32(2.0), env.params,
+                                                                      rollout.shard_batch(b1, None))
+    np.testing.assert_allclose(np.asarray(o1["action"]), np.asarray(ref["action"]), rtol=1e-5, atol=1e-7)
 
 
 def test_modality_flags_white_image_zero_proprio_zero_latents(debug_stores):

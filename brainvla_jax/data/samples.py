@@ -21,6 +21,7 @@ import numpy as np
 
 from brainvla_jax.data import windows
 from brainvla_jax.data.episodes import EpisodeStore
+from brainvla_jax.envs.sim import Env
 
 
 @dataclass
@@ -131,21 +132,25 @@ class FrameRenderer:
     90 % crop (so training crops are distributed around the evaluation's centre crop, as in OpenVLA-OFT).
     """
 
-    def __init__(self, env, crop: bool = True):
-        from brainvla_jax.envs import core, render
+    def __init__(self, env: Env, crop: bool = True):
+        from brainvla_jax.envs import sim
 
-        ep, rp = env.params
-        area = render.CROP_AREA if crop else 1.0  # crop=False: full frame resized (stage B random-crops it)
-
-        def one(qpos, mocap):
-            d = core.kinematics(ep, qpos, mocap)
-            from mujoco import mjx
-
-            d = mjx.camlight(ep.model, d)
-            rgb, _ = render.render_data(rp, d)
-            return render.observation_transform(rgb, out_size=getattr(env, "obs_size", render.OBS_SIZE), area=area)
-
-        self._fn = jax.jit(jax.vmap(one))
+        params = env.params if isinstance(env, sim.Env) else _legacy_sim_params(env)
+        if not crop:  # the full frame resized (stage B random-crops it)
+            params = params.replace(crop_area=1.0)
+        self._fn = jax.jit(jax.vmap(lambda qpos, mocap: sim.observe_qpos(params, qpos, mocap)))
 
     def __call__(self, qpos, mocap_pos) -> jax.Array:
         return self._fn(jnp.asarray(qpos, jnp.float32), jnp.asarray(mocap_pos, jnp.float32))
+
+
+def _legacy_sim_params(env):
+    """``SimParams`` of a ``pipeline.StoreEnv`` (params = (EnvParams, RenderParams) and ``obs_size``).
+
+    Transitional: remove once the pipeline's callers build their env with ``datasets.store_env`` (a typed
+    ``envs.Env``); the only place that reads the old tuple.
+    """
+    from brainvla_jax.envs import sim
+
+    env_params, render_params = env.params
+    return sim.SimParams(env=env_params, render=render_params, obs_size=int(env.obs_size))
