@@ -41,8 +41,11 @@ def resolve_preset(name: str, presets: Mapping[str, T], kind: str = "preset") ->
 # ----------------------------------------------------------------------------------------------------------------
 # Pipeline presets (DESIGN.md "Presets"): which sub-presets and budgets each stage uses.
 
+import dataclasses  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from typing import Literal  # noqa: E402
+
+from brainvla_jax import datasets  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,9 @@ class PipelineConfig:
     poyo_steps: int | None = None
     poyo_eval_every: int = 100
     lstm_hidden: int = 256
+    # POYO baseline minibatch (None: min(32, stage_c_batch), which is the paper's 32 on the paper presets);
+    # an explicit field instead of the old ``cfg.name.startswith("paper")`` test (read it via poyo_batch_size)
+    poyo_batch: int | None = None
     rollout_batch: int = 64
     max_test_episodes: int | None = None
     # Observation: render_size² render, 90 % area centre crop, resize to obs_size² (the paper: 256 -> 224).
@@ -100,8 +106,9 @@ class PipelineConfig:
     obs_size: int = 224
 
     def __post_init__(self):
-        if self.dataset not in ("h1", "m2"):
-            raise ValueError(f"PipelineConfig.dataset must be 'h1' or 'm2', got {self.dataset!r}")
+        if self.dataset not in datasets.DATASETS:
+            raise ValueError(f"PipelineConfig.dataset must be one of {', '.join(map(repr, datasets.DATASETS))}, "
+                             f"got {self.dataset!r}")
         if self.stage_b_loss not in ("l1", "mse"):
             raise ValueError(f"PipelineConfig.stage_b_loss must be 'l1' or 'mse', got {self.stage_b_loss!r}")
         if self.stage_b_backbone not in ("lora", "full"):
@@ -111,39 +118,43 @@ class PipelineConfig:
                 raise ValueError(f"PipelineConfig.{f_} must be ≥ 1, got {getattr(self, f_)}")
 
     @property
-    def action_dim(self) -> int:
-        return 7 if self.dataset == "h1" else 2
+    def spec(self) -> datasets.DatasetSpec:
+        """The dataset's vocabulary (scene, action dim, dimension names, tasks, label)."""
+        return datasets.get_dataset(self.dataset)
 
+    @property
+    def action_dim(self) -> int:
+        return self.spec.action_dim
+
+    @property
+    def poyo_batch_size(self) -> int:
+        return self.poyo_batch if self.poyo_batch is not None else min(32, self.stage_c_batch)
+
+
+def _for_d2(cfg: PipelineConfig) -> PipelineConfig:
+    """The D2 member of a preset family: the D1 preset with dataset m2 (every budget shared)."""
+    return dataclasses.replace(cfg, name=cfg.name.replace("-d1", "-d2") if cfg.name.endswith("-d1") else f"{cfg.name}-d2",
+                               dataset="m2")
+
+
+_DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2, stage_b_batch=2,
+                        stage_c_steps=2, stage_c_batch=4, ckpt_every=1, baseline_epochs=1, lstm_hidden=16,
+                        rollout_batch=8, max_test_episodes=4, render_size=128, obs_size=112,
+                        baseline_steps_per_epoch=20)
+# 2-CPU-core budgets (quickstart ≤ 15 min for D1 + D2), chosen from the learning curves of docs/method.md
+# (ours): stage B trains the whole tiny backbone with validation early stopping; POYO gets a step budget.
+_TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
+                       stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
+                       stage_b_loss="mse", stage_b_pool=4096,
+                       stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
+                       ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
+                       max_test_episodes=24, render_size=128, obs_size=112,
+                       baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100)
+_PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
+                        stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 
 PIPELINES: dict[str, PipelineConfig] = {
-    "debug": PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2, stage_b_batch=2,
-                            stage_c_steps=2, stage_c_batch=4, ckpt_every=1, baseline_epochs=1, lstm_hidden=16,
-                            rollout_batch=8, max_test_episodes=4, render_size=128, obs_size=112,
-                            baseline_steps_per_epoch=20),
-    "debug-d2": PipelineConfig("debug-d2", "m2", "debug", "tiny", "tiny", stage_b_steps=2, stage_b_batch=2,
-                               stage_c_steps=2, stage_c_batch=4, ckpt_every=1, baseline_epochs=1,
-                               lstm_hidden=16, rollout_batch=8, max_test_episodes=4, render_size=128, obs_size=112,
-                            baseline_steps_per_epoch=20),
-    # 2-CPU-core budgets (quickstart ≤ 15 min for D1 + D2), chosen from the learning curves of docs/method.md
-    # (ours): stage B trains the whole tiny backbone with validation early stopping; POYO gets a step budget.
-    "tiny-d1": PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
-                              stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
-                              stage_b_loss="mse", stage_b_pool=4096,
-                              stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
-                              ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
-                              max_test_episodes=24, render_size=128, obs_size=112,
-                              baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100),
-    "tiny-d2": PipelineConfig("tiny-d2", "m2", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
-                              stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
-                              stage_b_loss="mse", stage_b_pool=4096,
-                              stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
-                              ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
-                              max_test_episodes=24, render_size=128, obs_size=112,
-                              baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100),
-    "paper-d1": PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
-                               stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64),
-    "paper-d2": PipelineConfig("paper-d2", "m2", None, "paper", "paper", stage_b_steps=50_000,
-                               stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64),
+    c.name: c for c in (_DEBUG, _for_d2(_DEBUG), _TINY, _for_d2(_TINY), _PAPER, _for_d2(_PAPER))
 }
 
 

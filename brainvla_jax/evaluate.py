@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from brainvla_jax import metrics, outputs
+from brainvla_jax import datasets, metrics, outputs
 from brainvla_jax.data import instructions as instr
 
-D1_MEAS = ("d_item", "d_target", "roll", "pinch", "scoop", "thumb")
+D1_MEAS = datasets.H1.meas_names  # the simulated measurements D1 success reads
 D1_GT = ("roll", "pinch", "scoop", "thumb")
 
 
@@ -71,13 +71,14 @@ def score(dataset: str, episodes: list[dict], pred_action: np.ndarray, meas: dic
     pred_action: [E, >=n, A]; meas: {name: [E, >=n]} (D1 needs d_item, d_target, roll, pinch, scoop, thumb);
     bad: [E, >=n] bool non-finite flags (computed from pred_action when None).
     """
-    dataset = dataset.lower()
+    spec = datasets.get_dataset(dataset)
+    dataset = spec.key
     pred_action = np.asarray(pred_action, np.float64)
     if bad is None:
         bad = ~np.all(np.isfinite(pred_action), axis=-1)
     bad = np.asarray(bad, bool)
-    if dataset == "h1" and meas is None:
-        raise ValueError("score(h1): D1 success needs the simulated measurements (meas=...) of the rollout/replay")
+    if spec.scored_by_segment and meas is None:
+        raise ValueError(f"score({dataset}): {spec.label} success needs the simulated measurements (meas=...) of the rollout/replay")
     strings = instr.instructions(dataset)
     res = EvalResult(method=method, dataset=dataset, n_bad_actions=int(bad.sum()))
     by_session: dict[str, dict] = {}
@@ -93,13 +94,13 @@ def score(dataset: str, episodes: list[dict], pred_action: np.ndarray, meas: dic
         s["y"].append(y[keep]); s["p"].append(p[keep])
         # non-finite bins: counted as failures for success; excluded from R² (ours; reported as n_bad_actions)
         ep = dict(session=e["session"], trial=int(e["trial"]), length=n, n_bad=int(bad[i, :n].sum()))
-        if dataset == "h1":
+        if spec.scored_by_segment:
             outs = []
             for sg in e["segments"]:
                 a, b = sg["start"], sg["stop"]
                 task = sg["task"]
                 text = strings[sg["instruction_id"]] if sg["instruction_id"] >= 0 else ""
-                m = {k: np.asarray(meas[k][i, a:b], np.float64) for k in D1_MEAS}
+                m = {k: np.asarray(meas[k][i, a:b], np.float64) for k in spec.meas_names}
                 for k in D1_GT:
                     m[f"{k}_gt"] = np.asarray(e[f"meas_{k}"][a:b], np.float64)
                 ok = metrics.d1_segment_success(task, text, m)
