@@ -44,6 +44,8 @@ from typing import Iterable, Sequence
 import h5py
 import numpy as np
 
+from brainvla_jax import datasets
+
 SCHEMA_VERSION = 2  # 2: fletcher32 on every dataset, attrs_sha256, content_sha256
 CHUNK = 8
 
@@ -52,7 +54,7 @@ _EPISODE_COLS = ("session", "trial", "start_bin", "stop_bin", "offset", "length"
 _BIN_COLS = ("pose", "action", "chunk", "chunk_mask", "instruction_id", "eval_mask", "segment", "qpos", "mocap_pos")
 _SEG_COLS = ("episode", "start", "stop", "task", "instruction_id")
 _ROOT_ATTRS = ("schema_version", "dataset", "chunk", "n_units", "pose_map_scale", "pose_map_offset", "stats_json")
-ACTION_DIM = {"h1": 7, "m2": 2}
+ACTION_DIM = {k: s.action_dim for k, s in datasets.DATASETS.items()}
 
 
 def _attrs_digest(attrs) -> str:
@@ -504,14 +506,15 @@ def _gt_replay_fn():
     if "fn" not in _REPLAY_CACHE:
         import jax
 
-        from brainvla_jax.envs import core
+        from brainvla_jax import envs
 
         def run(params, init, actions):
-            s0 = core.reset(params, init)
+            scene = envs.scene_of(params)  # static: one lookup per trace
+            s0 = scene.reset(params, init)
 
             def body(s, a):
-                s2 = core.step(params, s, a)
-                return s2, (s.qpos, s.mocap_pos, core.measurements(params, s2))
+                s2 = scene.step(params, s, a)
+                return s2, (s.qpos, s.mocap_pos, scene.measurements(params, s2))
 
             _, out = jax.lax.scan(body, s0, actions)
             return out
@@ -575,22 +578,24 @@ def _build_locked(recordings_by_split, out: Path, *, dataset, progress, snap_tol
     from brainvla_jax import outputs
     from brainvla_jax.data import instructions as instr
     from brainvla_jax.data import normalize
+    from brainvla_jax import envs
     from brainvla_jax.envs import d1_hand, d2_fingers
 
-    dataset = dataset.lower()
-    if dataset not in ("h1", "m2"):
+    if str(dataset).lower() not in datasets.DATASETS:
         raise ValueError(f"build: dataset must be 'h1' or 'm2', got {dataset!r}")
+    spec = datasets.get_dataset(dataset)
+    dataset = spec.key
+    scene = envs.get_scene(spec.scene)
     train = recordings_by_split.get("train") or []
     if not train:
         raise ValueError("build: no training recordings; the pose map and normalisation statistics are "
                          "fitted on the training split (check the data folder and `discover`)")
     n_units = max(r.n_units for rs in recordings_by_split.values() for r in rs)
-    if dataset == "h1":
-        pose_map = d1_hand.fit_pose_map(np.concatenate([r.position for r in train]))
-        params = d1_hand.make_params(pose_map=pose_map)
+    if scene.fits_pose_map:
+        params = scene.make_params(pose_map=d1_hand.fit_pose_map(np.concatenate([r.position for r in train])))
     else:
-        params = d2_fingers.make_params()
-        pose_map = params.pose_map
+        params = scene.make_params()
+    pose_map = params.pose_map
     scale, offset = np.asarray(pose_map.scale), np.asarray(pose_map.offset)
 
     sessions, episodes = [], []
@@ -615,7 +620,7 @@ def _build_locked(recordings_by_split, out: Path, *, dataset, progress, snap_tol
                                                    np.cumsum(vel, 0)[:-1]])).astype(np.float32)
             ins_bins = np.full(n, -1, np.int32)
             segs = []
-            if dataset == "h1":
+            if spec.scored_by_segment:  # D1: trials with task segments, item/target placed from the replay
                 tsegs = [sg for sg in rec.segments if sg.trial == k]
                 ge = _segment_end(tsegs, "Grasp") or _segment_end(tsegs, "Reach") or n
                 ce = _segment_end(tsegs, "Carry") or _segment_end(tsegs, "Release")
@@ -629,7 +634,7 @@ def _build_locked(recordings_by_split, out: Path, *, dataset, progress, snap_tol
                         continue
                     iid = -1
                     if sg.task is not None:
-                        iid = instr.instruction_id("h1", instr.d1_instruction(sg.task, rec.position[sg.start:sg.stop]))
+                        iid = instr.instruction_id(dataset, instr.d1_instruction(sg.task, rec.position[sg.start:sg.stop]))
                         ins_bins[a:b] = iid
                     segs.append(dict(start=a, stop=b, task=sg.task, instruction_id=iid))
                 goal = np.zeros(2, np.float32)
@@ -639,15 +644,12 @@ def _build_locked(recordings_by_split, out: Path, *, dataset, progress, snap_tol
                 item_pos = target_pos = np.zeros(3, np.float32)
                 init = d2_fingers.make_init(pose0, goal)
                 try:
-                    ep_iid = instr.instruction_id("m2", instr.d2_instruction(pose0, goal))
+                    ep_iid = instr.instruction_id(dataset, instr.d2_instruction(pose0, goal))
                 except ValueError:
                     ep_iid = -1  # no displacement to describe (ours: scored, but not a training sample)
                 ins_bins[:] = ep_iid
             rep = gt_replay(params, init, vel)
-            meas = rep["meas"]
-            if dataset == "m2":
-                x = meas.pop("x")
-                meas = {"x_index": x[:, 0], "x_mrs": x[:, 1]}
+            meas = spec.store_meas(rep["meas"])
             episodes.append(dict(session=rec.session_id, trial=k, start_bin=s, stop_bin=e, split=split,
                                  init_pose=pose0, item_pos=item_pos, target_pos=target_pos, goal=goal,
                                  instruction_id=ep_iid, pose=poses, action=vel, instruction_id_bins=ins_bins,

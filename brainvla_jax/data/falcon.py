@@ -28,13 +28,14 @@ from typing import Iterable, Literal, Mapping, Sequence
 
 import numpy as np
 
+from brainvla_jax import datasets
 from brainvla_jax.data.splits import Splits, check_dataset, discover, parse_name  # noqa: F401  (re-export)
 
 BIN = 0.02
-H1_DIMS: tuple[str, ...] = ("tx", "ty", "tz", "rx", "g1", "g2", "g3")
-M2_DIMS: tuple[str, ...] = ("index", "mrs")
+H1_DIMS: tuple[str, ...] = datasets.H1.dim_names  # FALCON's covariate names (tx, ty, tz, rx, g1, g2, g3)
+M2_DIMS: tuple[str, ...] = datasets.M2.dim_names
 #: The paper's D1 task labels, in task order.
-TASKS: tuple[str, ...] = ("Reach", "Orient", "Shape", "Grasp", "Carry", "Orient2", "Release")
+TASKS: tuple[str, ...] = datasets.D1_TASKS
 
 #: Default H1 epoch-tag map: ``(regex, label)`` pairs, matched case-insensitively with ``re.search`` in order,
 #: the first match wins; label None excludes the tag explicitly. (ours) The real FALCON H1 state vocabulary is
@@ -105,12 +106,17 @@ class Recording:
     @property
     def bin_start(self) -> np.ndarray:
         """float64 [T]: start time of each bin (H1: timestamp - 0.02; M2: the timestamp)."""
-        return self.bin_times - BIN if self.dataset == "h1" else self.bin_times
+        return self.bin_times - BIN if self._timestamp == "end" else self.bin_times
 
     @property
     def bin_end(self) -> np.ndarray:
         """float64 [T]: end time of each bin (H1: the timestamp; M2: timestamp + 0.02)."""
-        return self.bin_times if self.dataset == "h1" else self.bin_times + BIN
+        return self.bin_times if self._timestamp == "end" else self.bin_times + BIN
+
+    @property
+    def _timestamp(self) -> str:
+        """What the file's bin timestamps mark (``DatasetSpec.timestamp``: H1 bin ends, M2 bin starts)."""
+        return datasets.get_dataset(self.dataset).timestamp
 
 
 # ----------------------------------------------------------------------------------------------- helpers

@@ -23,15 +23,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-Dataset = Literal["h1", "m2"]
-DATASETS: tuple[str, ...] = ("h1", "m2")
+from brainvla_jax import datasets
 
-#: DANDI dandiset id per dataset.
-DANDISET: dict[str, str] = {"h1": "000954", "m2": "000953"}
-#: DANDI subject name per dataset.
-SUBJECT: dict[str, str] = {"h1": "HumanPitt", "m2": "MonkeyN"}
+Dataset = Literal["h1", "m2"]
+DATASETS: tuple[str, ...] = tuple(datasets.DATASETS)
+
+#: DANDI dandiset id per dataset (``DatasetSpec.dandiset``).
+DANDISET: dict[str, str] = {k: s.dandiset for k, s in datasets.DATASETS.items()}
+#: DANDI subject name per dataset (``DatasetSpec.subject``).
+SUBJECT: dict[str, str] = {k: s.subject for k, s in datasets.DATASETS.items()}
 #: File-name suffix after the session id (M2 files carry ``_behavior+ecephys``, H1 files none).
-SUFFIX: dict[str, str] = {"h1": "", "m2": "_behavior+ecephys"}
+SUFFIX: dict[str, str] = {k: s.file_suffix for k, s in datasets.DATASETS.items()}
 
 SPLIT_NAMES: tuple[str, ...] = (
     "held-in-calib",
@@ -94,11 +96,7 @@ def check_dataset(dataset: str) -> str:
 def session_day(dataset: str, session_id: str) -> str:
     """Recording day of a session: H1 the date part ``19250108`` of ``19250108T111022``;
     M2 the date ``2020-10-27`` of ``2020-10-27-Run2``. Unrecognised ids are their own day."""
-    if dataset == "h1":
-        m = re.match(r"^(\d{8})T\d{6}$", session_id)
-        return m.group(1) if m else session_id
-    m = re.match(r"^(\d{4}-\d{2}-\d{2})(?:-Run\d+)?$", session_id)
-    return m.group(1) if m else session_id
+    return datasets.get_dataset(dataset).session_day(session_id)
 
 
 @dataclass(frozen=True)

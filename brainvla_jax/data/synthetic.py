@@ -59,9 +59,10 @@ from typing import Sequence
 
 import numpy as np
 
+from brainvla_jax.datasets import get_dataset
 from brainvla_jax.config import resolve_preset
 from brainvla_jax.data import splits as sp
-from brainvla_jax.data.falcon import BIN, H1_DIMS, M2_DIMS, bin_edges
+from brainvla_jax.data.falcon import BIN, H1_DIMS, bin_edges
 
 H1_TAGS: dict[str, str] = {
     "Reach": "ReachToObject",
@@ -210,7 +211,7 @@ class SessionData:
 
 
 def _rng(seed: int, dataset: str, *keys) -> np.random.Generator:
-    ent = [int(seed) & 0xFFFFFFFF, 1 if dataset == "h1" else 2]
+    ent = [int(seed) & 0xFFFFFFFF, get_dataset(dataset).seed_index]
     ent += [zlib.crc32(str(k).encode()) for k in keys]
     return np.random.default_rng(np.random.SeedSequence(ent))
 
@@ -380,7 +381,7 @@ def _all_days(dataset: str) -> list[str]:
 
 
 def _day_date(dataset: str, day: str) -> _dt.date:
-    return _dt.datetime.strptime(day, "%Y%m%d" if dataset == "h1" else "%Y-%m-%d").date()
+    return _dt.datetime.strptime(day, get_dataset(dataset).day_format).date()
 
 
 def _population(dataset: str, n_units: int, n_kin: int, n_ctx: int, seed: int, drift: DriftConfig) -> dict:
@@ -545,8 +546,8 @@ def simulate_session(dataset: str, session_id: str, split: str, cfg: SynthConfig
         "days_from_first": params.pop("days_from_first"),
         "n_silent": int(params["silent"].sum()),
         "n_swapped_channels": int((params["channel_unit"] != np.arange(n_units)).sum()),
-        "covariates": (["vel_" + n for n in (H1_DIMS if d == "h1" else M2_DIMS)]
-                       + ["pos_" + n for n in (H1_DIMS if d == "h1" else M2_DIMS)]
+        "covariates": (["vel_" + n for n in get_dataset(d).dim_names]
+                       + ["pos_" + n for n in get_dataset(d).dim_names]
                        + (list(H1_STATES) if d == "h1" else ["none", "init", "outward", "return"])),
         "trials": variants,
     }
@@ -565,12 +566,8 @@ def crop_trials(s: SessionData, n_trials: int = 2, split: str = "held-in-minival
     else:
         stop = int(s.trials[min(n_trials, len(s.trials)) - 1][1])
         epochs, trials = [], s.trials[:n_trials]
-    if s.dataset == "h1":
-        t_end = s.bin_times[stop - 1]
-        spikes = [x[x < t_end] for x in s.spike_times]
-    else:
-        t_end = s.bin_times[stop - 1] + BIN
-        spikes = [x[x < t_end] for x in s.spike_times]
+    t_end = s.bin_times[stop - 1] + (BIN if get_dataset(s.dataset).timestamp == "start" else 0.0)
+    spikes = [x[x < t_end] for x in s.spike_times]
     info = dict(s.info, split=split, n_bins=stop, trials=s.info["trials"][:n_trials])
     return dataclasses.replace(
         s, split=split, bin_times=s.bin_times[:stop], position=s.position[:stop], velocity=s.velocity[:stop],
@@ -583,10 +580,11 @@ def crop_trials(s: SessionData, n_trials: int = 2, split: str = "held-in-minival
 
 def _session_start(dataset: str, session_id: str) -> _dt.datetime:
     try:
-        if dataset == "h1":
-            t = _dt.datetime.strptime(session_id, "%Y%m%dT%H%M%S")
+        spec = get_dataset(dataset)
+        if spec.session_format is not None:
+            t = _dt.datetime.strptime(session_id, spec.session_format)
         else:
-            t = _dt.datetime.strptime(sp.session_day(dataset, session_id), "%Y-%m-%d")
+            t = _dt.datetime.strptime(spec.session_day(session_id), spec.day_format)
     except ValueError:
         t = _dt.datetime(2000, 1, 1)
     return t.replace(tzinfo=_dt.timezone.utc)
@@ -710,7 +708,8 @@ def write_synthetic(root: str | Path, preset: str | SynthConfig = "tiny", datase
     for d, split, sid in it:
         if d not in pops:
             n_units = cfg.n_units_h1 if d == "h1" else cfg.n_units_m2
-            pops[d] = _population(d, n_units, 7 if d == "h1" else 2, len(H1_STATES) if d == "h1" else 4, seed,
+            pops[d] = _population(d, n_units, get_dataset(d).action_dim,
+                                  len(H1_STATES) if d == "h1" else 4, seed,
                                   cfg.drift)
         s = simulate_session(d, sid, split, cfg, seed=seed, population=pops[d])
         path = root / sp.DANDISET[d] / sp.dandi_filename(d, split, sid)
