@@ -42,6 +42,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from brainvla_jax.envs import core, d1_hand, d2_fingers  # noqa: E402
 from brainvla_jax.envs import render as R  # noqa: E402
+from brainvla_jax.envs import sim  # noqa: E402
 
 CHUNK = 8
 
@@ -94,7 +95,7 @@ def bench_jax(scene, B, queries, reps, render_chunk, dev, rng):
             chunk = render_chunk if (render_chunk and B > render_chunk) else None
 
             def obs(p, rp, s):
-                one = lambda x: R.observe(p, rp, x)  # noqa: E731
+                one = lambda x: sim.observe(sim.SimParams(env=p, render=rp), x)  # noqa: E731
                 if chunk is None:
                     return jax.vmap(one)(s)
                 return jax.lax.map(one, s, batch_size=chunk)
