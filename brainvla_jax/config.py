@@ -133,8 +133,8 @@ class PipelineConfig:
 
 def _for_d2(cfg: PipelineConfig) -> PipelineConfig:
     """The D2 member of a preset family: the D1 preset with dataset m2 (every budget shared)."""
-    return dataclasses.replace(cfg, name=cfg.name.replace("-d1", "-d2") if cfg.name.endswith("-d1") else f"{cfg.name}-d2",
-                               dataset="m2")
+    name = cfg.name[:-3] + "-d2" if cfg.name.endswith("-d1") else f"{cfg.name}-d2"
+    return dataclasses.replace(cfg, name=name, dataset="m2")
 
 
 _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2, stage_b_batch=2,

@@ -78,7 +78,8 @@ def score(dataset: str, episodes: list[dict], pred_action: np.ndarray, meas: dic
         bad = ~np.all(np.isfinite(pred_action), axis=-1)
     bad = np.asarray(bad, bool)
     if spec.scored_by_segment and meas is None:
-        raise ValueError(f"score({dataset}): {spec.label} success needs the simulated measurements (meas=...) of the rollout/replay")
+        raise ValueError(f"score({dataset}): {spec.label} success needs the simulated measurements (meas=...) "
+                         "of the rollout/replay")
     strings = instr.instructions(dataset)
     res = EvalResult(method=method, dataset=dataset, n_bad_actions=int(bad.sum()))
     by_session: dict[str, dict] = {}

@@ -116,7 +116,8 @@ MUTANTS: list[Mutant] = [
            "R² is computed over the eval-mask bins only", fast=True),
     Mutant("policy_rollout_jits_per_batch",
            (("brainvla_jax/rollout.py", "        state = reset(env_params, batch.init)\n",
-             "        state = jax.jit(lambda p, i0: jax.vmap(lambda i: spec.env.reset(p, i))(i0))(env_params, batch.init)\n"),),
+             "        state = jax.jit(lambda p, i0: jax.vmap(lambda i: spec.env.reset(p, i))(i0))"
+             "(env_params, batch.init)\n"),),
            ("tests/test_rollout.py::test_second_policy_rollout_of_same_bucket_compiles_nothing",),
            "make_policy_rollout builds its jitted reset/observe/execute once; a second batch compiles nothing"),
     Mutant("gt_replay_measures_before_the_action",

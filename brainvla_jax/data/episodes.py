@@ -634,10 +634,12 @@ def _build_locked(recordings_by_split, out: Path, *, dataset, progress, snap_tol
                         continue
                     iid = -1
                     if sg.task is not None:
-                        iid = instr.instruction_id(dataset, instr.d1_instruction(sg.task, rec.position[sg.start:sg.stop]))
+                        text = instr.d1_instruction(sg.task, rec.position[sg.start:sg.stop])
+                        iid = instr.instruction_id(dataset, text)
                         ins_bins[a:b] = iid
                     segs.append(dict(start=a, stop=b, task=sg.task, instruction_id=iid))
-                goal = np.zeros(2, np.float32)
+                goal = np.zeros(2, np.float32)  # store columns are shared by both datasets (one file schema);
+                # the env init built above carries only the scene's own fields
                 ep_iid = -1
             else:
                 goal = np.asarray(rec.tgt_loc[k], np.float32)
