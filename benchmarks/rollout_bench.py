@@ -47,7 +47,8 @@ def main(argv=None):
     import numpy as np
     from flax import nnx
 
-    from brainvla_jax import pipeline, rollout
+    from brainvla_jax import rollout
+    from brainvla_jax.stages import build
     from brainvla_jax.data.episodes import EpisodeStore
     from brainvla_jax.encoder.model import SpikeEncoder, encoder_config
     from brainvla_jax.policy import JaxMLPPolicy
@@ -56,7 +57,7 @@ def main(argv=None):
         a.batches, a.queries, a.repeats, a.cpu_worlds = "8,16", 4, 1, 8
     batches = [int(b) for b in a.batches.split(",")]
     store = EpisodeStore(a.store)
-    env = pipeline.StoreEnv.for_store(store)
+    env = build.StoreEnv.for_store(store)
     eps = [store.episode(int(k)) for k in store.episode_ids("test")]
     spikes = {s: store.session_spikes(s) for s in {e["session"] for e in eps}}
     A = eps[0]["action"].shape[1]

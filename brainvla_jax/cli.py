@@ -129,14 +129,15 @@ def build(data: Path = typer.Option(..., help="FALCON root (DANDI download folde
           max_frames: int = typer.Option(64, min=1, help="frames per episode to export with --export-frames"),
           force: bool = typer.Option(False, help="replace a file at --out that is not an episode store")):
     """Replay recordings in MuJoCo MJX and write the VLA-compatible episode store (+ dataset_statistics.json)."""
-    from brainvla_jax import pipeline
+    from brainvla_jax import report
+    from brainvla_jax.stages import build as build_stage
 
     if not data.is_dir():
         raise ValueError(f"--data {data} is not a folder; give the FALCON root (a DANDI download or `brainvla synth` output)")
-    path = pipeline.build_store(data, _val(dataset), out, progress=True, force=force)
+    path = build_stage.build_store(data, _val(dataset), out, progress=True, force=force)
     typer.echo(f"wrote {path}")
     if export_frames is not None:
-        n = pipeline.export_frames(path, export_frames, max_frames=max_frames)
+        n = report.export_frames(path, export_frames, max_frames=max_frames)
         typer.echo(f"exported {n} frames to {export_frames}")
 
 
@@ -147,9 +148,9 @@ def render(store: Path = typer.Option(..., help="episode store (.h5)"),
            out: Path = typer.Option(Path("replay.gif"), help=".mp4 or .gif video, plus a strip .png beside it"),
            camera: str = typer.Option("front")):
     """Render the ground-truth replay of one episode to a video and a frame strip."""
-    from brainvla_jax import pipeline
+    from brainvla_jax import report
 
-    paths = pipeline.render_episode(store, session, episode, out, camera=camera)
+    paths = report.render_episode(store, session, episode, out, camera=camera)
     for p in paths:
         typer.echo(f"wrote {p}")
 
@@ -164,11 +165,11 @@ def train_policy(store: Path = typer.Option(..., help="episode store (.h5)"),
                  resume: bool = typer.Option(False, help="continue from the newest valid checkpoint of this run in --out"),
                  force: bool = typer.Option(False, help="discard the outputs of an earlier run in --out")):
     """Stage B: LoRA-adapt the OpenVLA-OFT policy on rendered frames + language instructions."""
-    from brainvla_jax import pipeline
+    from brainvla_jax.stages import policy as policy_stage
 
     cfg = _pipeline(preset)
     _check_store(cfg, store)
-    pipeline.train_policy(cfg, store, out, base=base, steps=steps, lora=lora, resume=resume, force=force)
+    policy_stage.train_policy(cfg, store, out, base=base, steps=steps, lora=lora, resume=resume, force=force)
 
 
 @app.command("train-encoder")
@@ -182,7 +183,7 @@ def train_encoder(store: Optional[Path] = typer.Option(None, help="episode store
                   resume: bool = typer.Option(False, help="continue from the newest valid checkpoint of this run in --out"),
                   force: bool = typer.Option(False, help="discard the outputs of an earlier run in --out")):
     """Stage C (align/action/both) or the POYO baseline (objective poyo): train the spike encoder."""
-    from brainvla_jax import pipeline
+    from brainvla_jax.stages import encoder as encoder_stage
 
     cfg = _pipeline(preset)
     objective = _val(objective)
@@ -190,8 +191,8 @@ def train_encoder(store: Optional[Path] = typer.Option(None, help="episode store
         _check_store(cfg, store)
     if policy is not None and not policy.is_dir():
         raise ValueError(f"--policy {policy} is not a directory; give a stage B policy directory (`brainvla train-policy --out`)")
-    res = pipeline.train_encoder(cfg, store=store, out=out, policy_dir=policy, objective=objective, data=data,
-                                 steps=steps, resume=resume, force=force)
+    res = encoder_stage.train_encoder(cfg, store=store, out=out, policy_dir=policy, objective=objective, data=data,
+                                      steps=steps, resume=resume, force=force)
     if res is not None:
         typer.echo(res)
 
@@ -206,7 +207,7 @@ def rollout(store: Path = typer.Option(..., help="episode store (.h5)"),
             modality: Modality = typer.Option("full"),
             videos: int = typer.Option(2, min=0, help="number of episodes to save as GIF + frame strip")):
     """Causal closed-loop rollouts on a split; writes R²/SR tables, plots and videos."""
-    from brainvla_jax import pipeline
+    from brainvla_jax.stages import rollout as rollout_stage
 
     cfg = _pipeline(preset)
     _check_store(cfg, store)
@@ -214,7 +215,8 @@ def rollout(store: Path = typer.Option(..., help="episode store (.h5)"),
         if d is not None and not d.is_dir():
             raise ValueError(f"{name} {d} is not a directory; give the run directory written by train-"
                              f"{'policy' if name == '--policy' else 'encoder'} --out")
-    pipeline.rollout_report(cfg, store, policy, encoder, out, split=_val(split), modality=_val(modality), videos=videos)
+    rollout_stage.rollout_report(cfg, store, policy, encoder, out, split=_val(split), modality=_val(modality),
+                                 videos=videos)
 
 
 @app.command()
@@ -224,13 +226,13 @@ def baselines(store: Path = typer.Option(..., help="episode store (.h5)"),
               which: str = typer.Option("wiener,lstm,poyo", help="comma-separated: wiener, lstm, cyclegan, poyo, "
                                         "ndt2, nomad, spint, ndt3, or the groups default | extra | all")):
     """Train and evaluate the baselines (R² and open-loop replay SR on the test sessions)."""
-    from brainvla_jax import pipeline
     from brainvla_jax.baselines import resolve_baselines
+    from brainvla_jax.stages import baselines as baselines_stage
 
     cfg = _pipeline(preset)
     names = resolve_baselines(which)  # ValueError (with "did you mean") -> one Error line, exit 2
     _check_store(cfg, store)
-    rows = pipeline.run_baselines(cfg, store, out, which=names)
+    rows = baselines_stage.run_baselines(cfg, store, out, which=names)
     for r in rows:
         typer.echo(r)
 

@@ -11,6 +11,8 @@ Writes ``ablation_modality.md/.csv/.json/.png``.
 
 from __future__ import annotations
 
+from brainvla_jax import report
+from brainvla_jax.stages import cache
 from experiments import _common as C
 
 LABELS = {"full": "BrainVLA", "neural+vision": "Neural+Vision", "neural+proprio": "Neural+Proprio",
@@ -29,21 +31,21 @@ def run(args) -> list[dict]:
     from brainvla_jax.policy import MODALITIES
 
     ctx = C.context_from_args(args)
-    C.preflight(ctx)
+    cache.preflight(ctx)
     rows = []
     for ds in ctx.datasets:
-        res = C.ensure_rollouts(ctx, ds, list(MODALITIES))
+        res = cache.ensure_rollouts(ctx, ds, list(MODALITIES))
         for name, m in MODALITIES.items():
             mark = lambda on: "✓" if on else "✗"
             rows.append(C.row_of(res[name], LABELS[name], variant=name, neural=mark(m.neural), vision=mark(m.vision),
                                  proprio=mark(m.proprio)))
-    md, _ = C.write_method_table(rows, ctx.out, "ablation_modality",
+    md, _ = report.write_method_table(rows, ctx.out, "ablation_modality",
                                  f"Modality ablation ({ctx.family} preset; the trained model fixed, modalities removed "
                                  "at inference; mean ± std over test sessions)", ctx.datasets,
                                  extra_cols=("neural", "vision", "proprio"), first_col="Variant",
                                  notes="Removed vision = white image, removed proprio = zeros, removed neural = zero "
                                        "latents in the 38 neural slots.")
-    C.method_figure(rows, ctx.datasets, ctx.out / "ablation_modality.png", "Modality ablation (test sessions)")
+    report.method_figure(rows, ctx.datasets, ctx.out / "ablation_modality.png", "Modality ablation (test sessions)")
     C.finish(ctx, md, dict(rows=rows, paper=PAPER), "ablation_modality")
     return rows
 

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from brainvla_jax import report
+from brainvla_jax.stages import cache
 from experiments import _common as C
 
 #: The paper's seconds per query (batch 1, chunk 8; NVIDIA RTX PRO 6000 Blackwell Server Edition).
@@ -81,7 +83,7 @@ def build(family: str, ds: str, dev, base: Path | None = None):
     from vla_bridge.policy import TorchVLAPolicy
     from vla_bridge.tokenizer import build_tiny_tokenizer
 
-    pcfg = get_pipeline(C.FAMILIES[family][ds])
+    pcfg = get_pipeline(cache.FAMILIES[family][ds])
     A = pcfg.action_dim
     vcfg = get_config(pcfg.vla, action_dim=A, proprio_dim=A, image_size=pcfg.obs_size)
     t0 = time.perf_counter()
@@ -167,7 +169,7 @@ def run(args) -> list[dict]:
         for b in batches:
             ts = time_infer(policy, observation(vcfg, b), iters, args.warmup)
             med = float(np.median(ts))
-            rows.append(dict(dataset=C.LABEL[ds], preset=C.FAMILIES[family][ds], device=dev_name, batch=b,
+            rows.append(dict(dataset=C.LABEL[ds], preset=cache.FAMILIES[family][ds], device=dev_name, batch=b,
                              action_dim=vcfg.action_dim, chunk=vcfg.chunk, median_ms=1e3 * med,
                              p10_ms=1e3 * float(np.percentile(ts, 10)), p90_ms=1e3 * float(np.percentile(ts, 90)),
                              ms_per_obs=1e3 * med / b, iters=iters, warmup=args.warmup,
@@ -182,19 +184,19 @@ def run(args) -> list[dict]:
     md_rows = [[r["dataset"], r["preset"], r["batch"], f"{r['median_ms']:.2f}", f"{r['p10_ms']:.2f}–{r['p90_ms']:.2f}",
                 f"{r['ms_per_obs']:.2f}", f"{r['paper_ms_per_query']:.0f}" if r["batch"] == 1 else "–"] for r in rows]
     keys = list(rows[0])
-    md, _ = C.write_markdown_csv(out, "latency", f"Policy inference latency per query on {dev_name}",
+    md, _ = report.write_markdown_csv(out, "latency", f"Policy inference latency per query on {dev_name}",
                                  ["Dataset", "Preset", "Batch", "median ms/call", "p10–p90 ms", "ms per observation",
                                   "paper ms/query (batch 1)"], md_rows, keys, [[r[k] for k in keys] for r in rows],
                                  notes=f"One call = TorchVLAPolicy.infer on a batched observation (chunk 8), median "
                                        f"of {iters} calls after {args.warmup} warm-up calls; weights: "
                                        f"{'--base' if args.base else 'random'}.")
-    plt = C.pyplot()
+    plt = report.pyplot()
     fig, ax = plt.subplots(figsize=(3 + 1.5 * len(datasets), 3))
     vals = np.array([[next(r["median_ms"] for r in rows if r["dataset"] == C.LABEL[d] and r["batch"] == b)
                       for d in datasets] for b in batches])
     errs = np.array([[next((r["p90_ms"] - r["p10_ms"]) / 2 for r in rows if r["dataset"] == C.LABEL[d] and r["batch"] == b)
                       for d in datasets] for b in batches])
-    C.grouped_bars(ax, [C.LABEL[d] for d in datasets], [f"batch {b}" for b in batches], vals, errs,
+    report.grouped_bars(ax, [C.LABEL[d] for d in datasets], [f"batch {b}" for b in batches], vals, errs,
                    ylabel="ms per call", title=f"policy latency ({family}, {dev.type})")
     fig.tight_layout()
     fig.savefig(out / "latency.png", dpi=120)

@@ -29,10 +29,9 @@ def _f(r, k):
 
 
 def plot_run(run: Path, out: Path, tag: str) -> list[Path]:
-    import matplotlib
+    from brainvla_jax.report import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out.mkdir(parents=True, exist_ok=True)
     written = []

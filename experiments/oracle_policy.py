@@ -1,7 +1,7 @@
 """Table "VLA adaptation with language and vision (oracle policy)": the language-conditioned closed-loop rollout.
 
 The stage B policy gets the segment's/trial's language instruction and the evolving rendered observation (no
-neural input; what ``pipeline.rollout_report(encoder_dir=None)`` evaluates) on the test sessions. Two rows, as in
+neural input; what ``stages.rollout.rollout_report(encoder_dir=None)`` evaluates) on the test sessions. Two rows, as in
 the paper: "OpenVLA + task heads" (frozen backbone, learnable action head + proprio projector; stage B with
 ``lora=False``) and "OpenVLA + LoRA + task heads" (``lora=True``, the policy BrainVLA's stage C uses).
 
@@ -12,6 +12,8 @@ Writes ``oracle.md/.csv/.json/.png``.
 
 from __future__ import annotations
 
+from brainvla_jax import report
+from brainvla_jax.stages import cache
 from experiments import _common as C
 
 ROWS = (("heads", "OpenVLA + task heads"), ("lora", "OpenVLA + LoRA + task heads"))
@@ -32,18 +34,18 @@ def run(args) -> list[dict]:
     bad = [w for w in want if w not in names]
     if bad or not want:
         raise ValueError(f"--rows {args.rows!r}: expected a comma-separated subset of heads, lora.")
-    C.preflight(ctx, [w == "lora" for w in want])
+    cache.preflight(ctx, [w == "lora" for w in want])
     rows = []
     for ds in ctx.datasets:
         for tag, label in ROWS:
             if tag in want:
-                res = C.ensure_rollouts(ctx, ds, ["full"], oracle=tag)["full"]
+                res = cache.ensure_rollouts(ctx, ds, ["full"], oracle=tag)["full"]
                 rows.append(C.row_of(res, label, lora="yes" if tag == "lora" else "no"))
-    md, _ = C.write_method_table(rows, ctx.out, "oracle", f"VLA adaptation with language and vision (oracle policy; "
+    md, _ = report.write_method_table(rows, ctx.out, "oracle", f"VLA adaptation with language and vision (oracle policy; "
                                  f"{ctx.family} preset; mean ± std over test sessions)", ctx.datasets,
                                  extra_cols=("lora",), first_col="Policy",
                                  notes="Language-conditioned causal closed-loop rollouts of the stage B policy.")
-    C.method_figure(rows, ctx.datasets, ctx.out / "oracle.png", "Oracle (language-conditioned) policy")
+    report.method_figure(rows, ctx.datasets, ctx.out / "oracle.png", "Oracle (language-conditioned) policy")
     C.finish(ctx, md, dict(rows=rows, paper=PAPER), "oracle")
     return rows
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from brainvla_jax import report
+from brainvla_jax.stages import cache
 from experiments import _common as C
 
 VARIANTS = (("full", "BrainVLA"), ("neural+proprio", "w/o vision"), ("vision+proprio", "w/o neural"))
@@ -37,8 +39,8 @@ def summarize(res: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def run(args) -> dict:
     ctx = C.context_from_args(args)
-    C.preflight(ctx)
-    plt = C.pyplot()
+    cache.preflight(ctx)
+    plt = report.pyplot()
     out: dict = {}
     md_rows, csv_rows = [], []
     single = len(ctx.datasets) == 1
@@ -47,7 +49,7 @@ def run(args) -> dict:
                                          [f"dim {i + 1}" for i in range(width)])]
     fig, axs = plt.subplots(1, len(ctx.datasets), figsize=(7 * len(ctx.datasets), 3.2), squeeze=False)
     for ax, ds in zip(axs[0], ctx.datasets):
-        res = C.ensure_rollouts(ctx, ds, [v for v, _ in VARIANTS])
+        res = cache.ensure_rollouts(ctx, ds, [v for v, _ in VARIANTS])
         names = C.DIM_NAMES[ds]
         vals, errs = [], []
         out[ds] = {}
@@ -57,17 +59,17 @@ def run(args) -> dict:
             errs.append(std)
             out[ds][label] = dict(variant=v, per_dim_r2=pooled.tolist(), session_mean=mean.tolist(),
                                   session_std=std.tolist(), n_sessions=len(res[v].get("per_session_dim_r2", {})))
-            md_rows.append([label, C.LABEL[ds], *[C.fmt(x) for x in pooled]] + ["–"] * (width - len(names)))
+            md_rows.append([label, C.LABEL[ds], *[report.fmt(x) for x in pooled]] + ["–"] * (width - len(names)))
             for d, n in enumerate(names):
                 csv_rows.append([label, v, C.LABEL[ds], n, pooled[d], mean[d], std[d], out[ds][label]["n_sessions"]])
-        C.grouped_bars(ax, names, [lab for _, lab in VARIANTS], np.array(vals), np.array(errs), ylabel="R²",
+        report.grouped_bars(ax, names, [lab for _, lab in VARIANTS], np.array(vals), np.array(errs), ylabel="R²",
                        title=f"{C.LABEL[ds]}: per-dimension R² (test sessions)")
     # mixed 7- and 2-dim rows: name the columns per dataset in a note
     note = "" if single else "; ".join(f"{C.LABEL[d]} dims: {', '.join(C.DIM_NAMES[d])}" for d in ctx.datasets)
     fig.tight_layout()
     fig.savefig(ctx.out / "per_dimension.png", dpi=120)
     plt.close(fig)
-    md, _ = C.write_markdown_csv(ctx.out, "per_dimension",
+    md, _ = report.write_markdown_csv(ctx.out, "per_dimension",
                                  f"Per-dimension R² ({ctx.family} preset; pooled over test sessions)", md_header,
                                  md_rows, ["variant", "modality", "dataset", "dim", "r2_pooled", "r2_session_mean",
                                            "r2_session_std", "n_sessions"], csv_rows, notes=note)

@@ -1,7 +1,7 @@
 """Table "Decoding performance comparison": BrainVLA vs. the baselines, R² and SR on D1 and D2.
 
 BrainVLA = stage B (LoRA-adapted policy) + stage C (spike encoder) evaluated by causal closed-loop rollouts on
-the held-out test sessions; the baselines (``pipeline.run_baselines``; default Wiener filter, LSTM, POYO,
+the held-out test sessions; the baselines (``stages.baselines.run_baselines``; default Wiener filter, LSTM, POYO,
 ``--baselines all`` adds CycleGAN+WF, NDT2-style, NoMAD-inspired, SPINT and NDT3-style) decode the same sessions
 causally and get their SR from open-loop replay of the decoded velocities. Rows marked "transductive" use
 unlabelled held-out neural data; the NDT3-style row's previous-behaviour inputs are its own predictions.
@@ -17,6 +17,8 @@ Writes ``table1.md`` (paper layout), ``table1.csv`` (one line per method × data
 
 from __future__ import annotations
 
+from brainvla_jax import report
+from brainvla_jax.stages import cache
 from experiments import _common as C
 
 #: The paper's Table "Decoding performance comparison" (mean R², SR), for reference in the JSON.
@@ -38,21 +40,21 @@ def parser():
 
 def run(args) -> list[dict]:
     ctx = C.context_from_args(args)
-    C.preflight(ctx)
+    cache.preflight(ctx)
     from brainvla_jax.baselines import resolve_baselines
 
     which = resolve_baselines(args.baselines)  # before any store is built: a typo fails at once
     rows = []
     for ds in ctx.datasets:
-        for res in C.ensure_baselines(ctx, ds, which):
+        for res in cache.ensure_baselines(ctx, ds, which):
             rows.append(C.row_of(res, res["method"]))
-        full = C.ensure_rollouts(ctx, ds, ["full"])["full"]
+        full = cache.ensure_rollouts(ctx, ds, ["full"])["full"]
         rows.append(C.row_of(full, "BrainVLA"))
-    md, _ = C.write_method_table(rows, ctx.out, "table1", f"Decoding performance comparison ({ctx.family} preset; "
+    md, _ = report.write_method_table(rows, ctx.out, "table1", f"Decoding performance comparison ({ctx.family} preset; "
                                  "mean ± std over test sessions)", ctx.datasets,
                                  notes="BrainVLA: causal closed-loop rollouts; baselines: causal decoding, SR from "
                                        "open-loop replay of the decoded velocities.")
-    C.method_figure(rows, ctx.datasets, ctx.out / "table1.png", "Decoding performance (test sessions)")
+    report.method_figure(rows, ctx.datasets, ctx.out / "table1.png", "Decoding performance (test sessions)")
     C.finish(ctx, md, dict(rows=rows, paper=PAPER), "table1")
     return rows
 

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from brainvla_jax import report
+from brainvla_jax.stages import cache
 from experiments import _common as C
 from experiments.per_dimension import VARIANTS
 
@@ -24,9 +26,9 @@ def parser():
 
 def run(args) -> dict:
     ctx = C.context_from_args(args, allowed=("h1",))
-    C.preflight(ctx)
+    cache.preflight(ctx)
     ds = "h1"
-    res = C.ensure_rollouts(ctx, ds, [v for v, _ in VARIANTS])
+    res = cache.ensure_rollouts(ctx, ds, [v for v, _ in VARIANTS])
     labels = [lab for _, lab in VARIANTS]
     tasks = list(C.D1_TASKS) + sorted({t for v, _ in VARIANTS for t in res[v]["per_task_sr"]} - set(C.D1_TASKS))
     mean = np.full((len(VARIANTS), len(tasks)), np.nan)
@@ -36,17 +38,17 @@ def run(args) -> dict:
             st = res[v]["per_task_sr"].get(t)
             if st is not None:
                 mean[i, j], std[i, j], pooled[i, j], n[i, j] = st["mean"], st["std"], st["pooled"], st["n"]
-    md_rows = [[t, *[("–" if n[i, j] == 0 else f"{C.fmt_pm(mean[i, j], std[i, j])} (n={n[i, j]})")
+    md_rows = [[t, *[("–" if n[i, j] == 0 else f"{report.fmt_pm(mean[i, j], std[i, j])} (n={n[i, j]})")
                      for i in range(len(VARIANTS))]] for j, t in enumerate(tasks)]
     csv_rows = [[t, lab, v, mean[i, j], std[i, j], pooled[i, j], n[i, j]]
                 for j, t in enumerate(tasks) for i, (v, lab) in enumerate(VARIANTS)]
-    md, _ = C.write_markdown_csv(ctx.out, "task_level", f"Task-level success rate on D1 ({ctx.family} preset; mean ± "
+    md, _ = report.write_markdown_csv(ctx.out, "task_level", f"Task-level success rate on D1 ({ctx.family} preset; mean ± "
                                  "std over test sessions, n = scored segments)", ["Task", *labels], md_rows,
                                  ["task", "variant", "modality", "sr_mean", "sr_std", "sr_pooled", "n_segments"],
                                  csv_rows)
-    plt = C.pyplot()
+    plt = report.pyplot()
     fig, ax = plt.subplots(figsize=(8, 3.2))
-    C.grouped_bars(ax, tasks, labels, mean, std, ylabel="SR", title="D1 task-level success (test sessions)",
+    report.grouped_bars(ax, tasks, labels, mean, std, ylabel="SR", title="D1 task-level success (test sessions)",
                    ylim=(0, 1.05))
     fig.tight_layout()
     fig.savefig(ctx.out / "task_level.png", dpi=120)

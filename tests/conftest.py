@@ -26,18 +26,22 @@ def debug_stores(tmp_path_factory):
 
     Returns dict(data=root, h1=store path, m2=store path).
     """
+    return build_debug_stores(tmp_path_factory.mktemp("debug_tree"))
+
+
+def build_debug_stores(root):
+    """The ``debug_stores`` fixture's tree and stores under ``root`` (also scripts/record_behaviour_lock.py)."""
     import warnings
 
-    from brainvla_jax import pipeline
     from brainvla_jax.data import synthetic
+    from brainvla_jax.stages import build
 
-    root = tmp_path_factory.mktemp("debug_tree")
     synthetic.write_synthetic(root / "data", preset="debug", progress=False)
     out = {"data": root / "data"}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for ds in ("h1", "m2"):
-            out[ds] = pipeline.build_store(root / "data", ds, root / f"{ds}.h5", progress=False)
+            out[ds] = build.build_store(root / "data", ds, root / f"{ds}.h5", progress=False)
     return out
 
 
@@ -46,11 +50,11 @@ def debug_policy_m2(debug_stores, tmp_path_factory):
     """A stage B policy (debug-d2 preset, 2 steps) on the debug M2 store, trained once per test session."""
     import numpy as np
 
-    from brainvla_jax import pipeline
     from brainvla_jax.config import get_pipeline
+    from brainvla_jax.stages import policy as policy_stage
 
     out = tmp_path_factory.mktemp("policy_m2")
-    res = pipeline.train_policy(get_pipeline("debug-d2"), debug_stores["m2"], out, steps=2, progress=False)
+    res = policy_stage.train_policy(get_pipeline("debug-d2"), debug_stores["m2"], out, steps=2, progress=False)
     assert res["step"] == 2 and np.isfinite(res["loss"])
     return out
 

@@ -74,9 +74,12 @@ def compute_numbers(stores: dict, work: Path) -> dict:
     outputs under ``work``; return {name: number}."""
     import torch
 
-    from brainvla_jax import pipeline
     from brainvla_jax.config import get_pipeline
-    from experiments import _common as C
+    from brainvla_jax.stages import baselines as baselines_stage
+    from brainvla_jax.stages import cache
+    from brainvla_jax.stages import encoder as encoder_stage
+    from brainvla_jax.stages import policy as policy_stage
+    from brainvla_jax.stages import rollout as rollout_stage
 
     prev = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -85,35 +88,35 @@ def compute_numbers(stores: dict, work: Path) -> dict:
         work = Path(work)
         for ds, preset in (("h1", "debug"), ("m2", "debug-d2")):
             cfg = dataclasses.replace(get_pipeline(preset), max_test_episodes=2)
-            rows = pipeline.run_baselines(cfg, stores[ds], work / ds / "baselines", progress=False)
+            rows = baselines_stage.run_baselines(cfg, stores[ds], work / ds / "baselines", progress=False)
             _numbers(rows, f"{ds}/baselines/rows", out)
             _folder_numbers(work / ds / "baselines", f"{ds}/baselines", out)
             _folder_numbers(work / ds / "baselines" / "poyo", f"{ds}/baselines/poyo", out)
 
         cfg = dataclasses.replace(get_pipeline("debug-d2"), max_test_episodes=2, rollout_batch=4)
         d = work / "m2"
-        res_b = pipeline.train_policy(cfg, stores["m2"], d / "policy", steps=2, progress=False)
+        res_b = policy_stage.train_policy(cfg, stores["m2"], d / "policy", steps=2, progress=False)
         _numbers({k: res_b[k] for k in ("step", "loss")}, "m2/stage_b", out)
         _numbers([list(h) for h in res_b["history"]], "m2/stage_b/history", out)
-        res_c = pipeline.stage_c(cfg, stores["m2"], d / "encoder", d / "policy", objective="both", progress=False)
+        res_c = encoder_stage.stage_c(cfg, stores["m2"], d / "encoder", d / "policy", objective="both", progress=False)
         _numbers(res_c, "m2/stage_c", out)
         _folder_numbers(d / "encoder", "m2/stage_c", out)
-        ret = pipeline.instruction_retrieval(cfg, stores["m2"], d / "encoder", d / "policy", n_batches=2,
+        ret = encoder_stage.instruction_retrieval(cfg, stores["m2"], d / "encoder", d / "policy", n_batches=2,
                                              batch_size=8)
         _numbers(ret, "m2/retrieval", out)
-        rows = pipeline.rollout_report(cfg, stores["m2"], d / "policy", d / "encoder", d / "rollout",
+        rows = rollout_stage.rollout_report(cfg, stores["m2"], d / "policy", d / "encoder", d / "rollout",
                                        modality="neural", videos=0, progress=False)
         _numbers(rows, "m2/rollout/rows", out)
         _folder_numbers(d / "rollout", "m2/rollout", out)
-        rows = pipeline.rollout_report(cfg, stores["m2"], d / "policy", None, d / "oracle", videos=0,
+        rows = rollout_stage.rollout_report(cfg, stores["m2"], d / "policy", None, d / "oracle", videos=0,
                                        progress=False)
         _numbers(rows, "m2/oracle/rows", out)
 
-        # the experiments' cached rollouts on the same models (their own scoring path, per-session R²)
-        ctx = C.Context(family="debug", out=work / "exp", datasets=("m2",), stores={"m2": Path(stores["m2"])},
+        # the experiments' cached rollouts on the same models (stages.cache; adds per-session R²)
+        ctx = cache.Context(family="debug", out=work / "exp", datasets=("m2",), stores={"m2": Path(stores["m2"])},
                         policies={"m2": d / "policy"}, encoders={"m2": d / "encoder"}, max_test_episodes=2,
                         progress=False)
-        res = C.ensure_rollouts(ctx, "m2", variants=("full", "vision"))
+        res = cache.ensure_rollouts(ctx, "m2", variants=("full", "vision"))
         for v, r in res.items():
             _numbers({k: x for k, x in r.items() if k not in ("key", "cache_key")}, f"m2/ensure_rollouts/{v}", out)
         return out

@@ -35,7 +35,8 @@ def test_jax_core_never_imports_torch():
     code = ("import sys; import brainvla_jax.rollout, brainvla_jax.evaluate, brainvla_jax.encoder.model, "
             "brainvla_jax.envs.render, brainvla_jax.data.episodes, brainvla_jax.data.samples, brainvla_jax.align, "
             "brainvla_jax.train.loop, brainvla_jax.baselines.poyo, brainvla_jax.baselines.lstm, "
-            "brainvla_jax.baselines.wiener, brainvla_jax.policy, brainvla_jax.pipeline, brainvla_jax.cli; "
+            "brainvla_jax.baselines.wiener, brainvla_jax.policy, brainvla_jax.pipeline, brainvla_jax.stages.cache, "
+            "brainvla_jax.report, brainvla_jax.cli; "
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"})

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from brainvla_jax import report
+from brainvla_jax.stages import cache
 from experiments import _common as C
 
 pytestmark = pytest.mark.slow  # ~4-5 min on 2 shared cores (stage B/C, baselines, rollouts for D1 and D2)
@@ -130,7 +132,7 @@ def test_per_session_dim_r2_matches_score():
     for i, e in enumerate(eps):
         pred[i, :e["length"]] = e["action"] + rng.normal(scale=[0.3, 1.0], size=e["action"].shape)
     pred[1, 5] = np.nan  # a non-finite bin is excluded, as in score()
-    ps = C.per_session_dim_r2(eps, pred)
+    ps = cache.per_session_dim_r2(eps, pred)
     assert set(ps) == {"s1", "s2"}
     for s, idx in (("s1", [0, 1]), ("s2", [2])):
         ref = evaluate.score("m2", [eps[i] for i in idx], pred[idx], method="x")
@@ -139,7 +141,7 @@ def test_per_session_dim_r2_matches_score():
     exact = np.zeros_like(pred)
     for i, e in enumerate(eps):
         exact[i, :e["length"]] = e["action"]
-    assert np.allclose([v for r in C.per_session_dim_r2(eps, exact).values() for v in r], 1.0)
+    assert np.allclose([v for r in cache.per_session_dim_r2(eps, exact).values() for v in r], 1.0)
 
 
 def test_method_table_layout(tmp_path):
@@ -149,7 +151,7 @@ def test_method_table_layout(tmp_path):
                  n_scored=2, n_sessions=1),
             dict(method="B", dataset="m2", r2_mean=-0.123, r2_std=0.05, sr_mean=0.0, sr_std=0.0, sr_pooled=0.0,
                  n_scored=2, n_sessions=1)]
-    md, cs = C.write_method_table(rows, tmp_path, "t", "title", ("h1", "m2"))
+    md, cs = report.write_method_table(rows, tmp_path, "t", "title", ("h1", "m2"))
     assert md_rows(md) == [["A", "0.50±0.10", "0.25±0.00", "nan±0.00", "1.00±0.00"],
                            ["B", "–", "–", "-0.12±0.05", "0.00±0.00"]]
     back = read_csv(cs)
@@ -172,7 +174,7 @@ def test_table1_decoding(shared):
     assert len(rows) == 8
     for ds in ("h1", "m2"):  # the cached stages the other scripts reuse
         for d in ("policy", "encoder", "baselines"):
-            assert json.loads((shared / ds / d / C.STAMP).read_text())
+            assert json.loads((shared / ds / d / cache.STAMP).read_text())
         assert (shared / ds / "rollouts" / "brainvla" / "full.json").exists()
 
 
@@ -180,7 +182,7 @@ def test_ablation_modality_reuses_model(shared):
     from brainvla_jax.policy import MODALITIES
     from experiments import ablation_modality
 
-    stamp = shared / "h1" / "policy" / C.STAMP
+    stamp = shared / "h1" / "policy" / cache.STAMP
     t_stamp = stamp.stat().st_mtime_ns
     ablation_modality.main([*FAST, "--out", str(shared), "--datasets", "h1"])
     assert stamp.stat().st_mtime_ns == t_stamp  # stage B not rerun
@@ -250,10 +252,10 @@ def test_oracle_policy(shared):
     rows = read_csv(shared / "oracle.csv")
     check_method_csv(rows, ("OpenVLA + task heads", "OpenVLA + LoRA + task heads"), ("D2",))
     assert [r["lora"] for r in rows] == ["no", "yes"]
-    heads = json.loads((shared / "m2" / "policy_heads" / C.STAMP).read_text())
+    heads = json.loads((shared / "m2" / "policy_heads" / cache.STAMP).read_text())
     assert heads["lora"] is False and heads["done"]
     # the LoRA row is the policy BrainVLA uses (not retrained), the heads row a second stage B run
-    assert json.loads((shared / "m2" / "policy" / C.STAMP).read_text())["lora"] is True
+    assert json.loads((shared / "m2" / "policy" / cache.STAMP).read_text())["lora"] is True
     check_png(shared / "oracle.png")
 
 
@@ -264,7 +266,7 @@ def test_cache_guards(shared):
     with pytest.raises(ValueError, match="delete .*policy"):
         per_dimension.main([*FAST, "--out", str(shared), "--steps-b", "7"])
     with pytest.raises(ValueError, match="preset"):  # another preset family on the same folder
-        C.ensure_policy(C.Context(family="tiny", out=shared, datasets=("h1",), progress=False), "h1")
+        cache.ensure_policy(cache.Context(family="tiny", out=shared, datasets=("h1",), progress=False), "h1")
 
 
 def test_latency_tiny(tmp_path):

@@ -159,21 +159,22 @@ def test_stage_b_full_backbone_trains_and_resumes(tmp_path, tok):
 def test_poyo_beats_a_constant_predictor_on_held_out_sessions(debug_stores, tmp_path):
     """POYO (debug encoder, the pipeline's recipe with a step budget) decodes held-out test sessions better
     than the training mean."""
-    from brainvla_jax import pipeline
     from brainvla_jax.config import get_pipeline
     from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.stages import baselines as baselines_stage
+    from brainvla_jax.stages import build
 
     # batch 16 (stage_c_batch): at the debug preset's batch 4 the encoder sits on its mean-prediction plateau
     cfg = dataclasses.replace(get_pipeline("debug-d2"), poyo_steps=600, poyo_eval_every=100, baseline_patience=10,
                               stage_c_batch=16)
     store = EpisodeStore(debug_stores["m2"])
-    test = pipeline.sessions_of(store, "test")
-    pred = pipeline._poyo_predict(cfg, store, test, tmp_path / "poyo", progress=False)
-    tr = [pipeline.session_arrays(store, s) for s in pipeline.sessions_of(store, "train")]
+    test = build.sessions_of(store, "test")
+    pred = baselines_stage._poyo_predict(cfg, store, test, tmp_path / "poyo", progress=False)
+    tr = [build.session_arrays(store, s) for s in build.sessions_of(store, "train")]
     mean = np.nanmean(np.concatenate([a["velocity"][a["mask"]] for a in tr]), 0)
     ys, ps = [], []
     for s in test:
-        a = pipeline.session_arrays(store, s)
+        a = build.session_arrays(store, s)
         ys.append(a["velocity"][a["mask"]])
         ps.append(pred[s][a["mask"]])
     y, p = np.concatenate(ys), np.concatenate(ps)
@@ -189,12 +190,13 @@ def test_tiny_recipe_pipeline_path_at_debug_size(debug_stores, tmp_path):
     import json
     from pathlib import Path
 
-    from brainvla_jax import pipeline
     from brainvla_jax.config import get_pipeline
+    from brainvla_jax.stages import encoder as encoder_stage
+    from brainvla_jax.stages import policy as policy_stage
 
     cfg = dataclasses.replace(get_pipeline("debug-d2"), stage_b_backbone="full", stage_b_loss="mse", stage_b_pool=16,
                               stage_b_eval_batches=1, stage_b_patience=1, ckpt_every=1)
-    res = pipeline.train_policy(cfg, debug_stores["m2"], tmp_path / "policy", steps=3, progress=False)
+    res = policy_stage.train_policy(cfg, debug_stores["m2"], tmp_path / "policy", steps=3, progress=False)
     rows = (tmp_path / "policy" / "eval.csv").read_text().splitlines()
     assert rows[0].startswith("step,train_loss,train_l1,train_mse,train_r2,val_l1")
     assert 2 <= len(rows) - 1 <= 3 and res["best_step"] is not None
@@ -204,10 +206,11 @@ def test_tiny_recipe_pipeline_path_at_debug_size(debug_stores, tmp_path):
     from brainvla_jax.data.episodes import EpisodeStore
 
     with EpisodeStore(debug_stores["m2"]) as st:
-        assert pipeline.load_trained_policy(tmp_path / "policy", st).action_loss == "mse"
-    out = pipeline.stage_c(cfg, debug_stores["m2"], tmp_path / "enc", tmp_path / "policy", steps=2, progress=False)
+        assert policy_stage.load_trained_policy(tmp_path / "policy", st).action_loss == "mse"
+    out = encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / "enc", tmp_path / "policy", steps=2,
+                                progress=False)
     assert out["step"] == 2 and np.isfinite(out["action_loss"])
-    r = pipeline.instruction_retrieval(cfg, debug_stores["m2"], tmp_path / "enc", tmp_path / "policy", n_batches=2,
-                                       batch_size=8)
+    r = encoder_stage.instruction_retrieval(cfg, debug_stores["m2"], tmp_path / "enc", tmp_path / "policy",
+                                            n_batches=2, batch_size=8)
     assert r["n"] == 16 and r["n_instructions"] == 17
     assert 0 <= r["top1"] <= r["top5"] <= 1

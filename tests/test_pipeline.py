@@ -6,7 +6,9 @@ import jax
 import numpy as np
 import pytest
 
-from brainvla_jax import pipeline
+from brainvla_jax.stages import encoder as encoder_stage
+from brainvla_jax.stages import policy as policy_stage
+from brainvla_jax.stages import rollout as rollout_stage
 from brainvla_jax.config import get_pipeline
 
 
@@ -19,16 +21,16 @@ def _params(run_dir, cfg, store_path):
     from brainvla_jax.data.episodes import EpisodeStore
 
     with EpisodeStore(store_path) as s:
-        _, params = pipeline.load_encoder(run_dir, cfg, s)
+        _, params = encoder_stage.load_encoder(run_dir, cfg, s)
     return jax.tree.leaves(params)
 
 
 def test_stage_c_resume_is_identical(debug_stores, policy_dir, tmp_path):
     cfg = dataclasses.replace(get_pipeline("debug-d2"), ckpt_every=2)
     store = debug_stores["m2"]
-    straight = pipeline.stage_c(cfg, store, tmp_path / "a", policy_dir, steps=4, progress=False)
-    pipeline.stage_c(cfg, store, tmp_path / "b", policy_dir, steps=2, progress=False)
-    resumed = pipeline.stage_c(cfg, store, tmp_path / "b", policy_dir, steps=4, resume=True, progress=False)
+    straight = encoder_stage.stage_c(cfg, store, tmp_path / "a", policy_dir, steps=4, progress=False)
+    encoder_stage.stage_c(cfg, store, tmp_path / "b", policy_dir, steps=2, progress=False)
+    resumed = encoder_stage.stage_c(cfg, store, tmp_path / "b", policy_dir, steps=4, resume=True, progress=False)
     assert straight["loss"] == pytest.approx(resumed["loss"], rel=1e-6)
     for a, b in zip(_params(tmp_path / "a", cfg, store), _params(tmp_path / "b", cfg, store)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
@@ -38,26 +40,26 @@ def test_stage_c_resume_is_identical(debug_stores, policy_dir, tmp_path):
 
 def test_stage_c_alignment_only_and_errors(debug_stores, policy_dir, tmp_path):
     cfg = get_pipeline("debug-d2")
-    r = pipeline.stage_c(cfg, debug_stores["m2"], tmp_path / "al", policy_dir, objective="align", steps=2,
+    r = encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / "al", policy_dir, objective="align", steps=2,
                          progress=False)
     assert np.isfinite(r["align_loss"]) and np.isnan(r["action_loss"])
     with pytest.raises(ValueError, match="needs --policy"):
-        pipeline.train_encoder(cfg, store=debug_stores["m2"], out=tmp_path / "x", objective="both")
+        encoder_stage.train_encoder(cfg, store=debug_stores["m2"], out=tmp_path / "x", objective="both")
     with pytest.raises(ValueError, match="needs --store"):
-        pipeline.train_encoder(cfg, store=None, out=tmp_path / "y", objective="align")
+        encoder_stage.train_encoder(cfg, store=None, out=tmp_path / "y", objective="align")
 
 
 def test_paper_policy_needs_a_local_checkpoint(debug_stores, tmp_path):
     cfg = get_pipeline("paper-d2")
     with pytest.raises(ValueError, match="needs --base"):
-        pipeline.train_policy(cfg, debug_stores["m2"], tmp_path / "p", steps=1, progress=False)
+        policy_stage.train_policy(cfg, debug_stores["m2"], tmp_path / "p", steps=1, progress=False)
 
 
 def test_oracle_and_brain_rollout_reports(debug_stores, policy_dir, tmp_path):
     cfg = dataclasses.replace(get_pipeline("debug-d2"), max_test_episodes=2, rollout_batch=4)
     store = debug_stores["m2"]
-    pipeline.stage_c(cfg, store, tmp_path / "enc", policy_dir, steps=1, progress=False)
-    rows = pipeline.rollout_report(cfg, store, policy_dir, tmp_path / "enc", tmp_path / "roll",
+    encoder_stage.stage_c(cfg, store, tmp_path / "enc", policy_dir, steps=1, progress=False)
+    rows = rollout_stage.rollout_report(cfg, store, policy_dir, tmp_path / "enc", tmp_path / "roll",
                                    modality="all", videos=1, progress=False)
     assert [r["method"] for r in rows][0] == "BrainVLA" and len(rows) == 7
     for r in rows:
@@ -65,5 +67,5 @@ def test_oracle_and_brain_rollout_reports(debug_stores, policy_dir, tmp_path):
     for f in ("rollout.md", "rollout.csv", "per_dimension_r2.png", "trajectory_example.png", "rollout_full.json"):
         assert (tmp_path / "roll" / f).exists(), f
     assert list((tmp_path / "roll").glob("*.gif"))
-    oracle = pipeline.rollout_report(cfg, store, policy_dir, None, tmp_path / "oracle", videos=0, progress=False)
+    oracle = rollout_stage.rollout_report(cfg, store, policy_dir, None, tmp_path / "oracle", videos=0, progress=False)
     assert oracle[0]["method"].startswith("Oracle") and len(oracle) == 1

@@ -1,4 +1,4 @@
-"""The rollout the product runs (``pipeline.causal_rollout`` -> ``rollout.make_policy_rollout``, the host-called
+"""The rollout the product runs (``stages.rollout.causal_rollout`` -> ``rollout.make_policy_rollout``, the host-called
 policy path), checked against an independent per-episode reference loop:
 
 - closed-loop causality: the same pure-JAX policy through the production path equals the reference rollout,
@@ -15,7 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from brainvla_jax import pipeline, rollout
+from brainvla_jax import rollout
+from brainvla_jax.stages import build
+from brainvla_jax.stages import rollout as rollout_stage
 from brainvla_jax.data import windows
 from brainvla_jax.data.episodes import EpisodeStore
 from brainvla_jax.policy import MODALITIES, Observation
@@ -25,7 +27,7 @@ RENDER, OBS = 64, 56  # small frames: the protocol is tested, not image quality
 
 def _setup(path, ids):
     store = EpisodeStore(path)
-    env = pipeline.StoreEnv.for_store(store, render_size=RENDER, obs_size=OBS)
+    env = build.StoreEnv.for_store(store, render_size=RENDER, obs_size=OBS)
     eps = [store.episode(int(k)) for k in ids]
     # the synthetic spikes lie on a 1 ms grid that meets the 20 ms bin edges, where float32 (on device) and
     # float64 (host reference) may disagree on window membership (windows.window_tokens_jax): move them
@@ -176,7 +178,7 @@ def test_each_modality_row_reaches_the_policy_input(d2):
     store, env = d2["store"], d2["env"]
     pol = _RecordingPolicy()
     ids = np.array(d2["ids"][:2])
-    res = pipeline.causal_rollout(store, ids, pol, _encode, jnp.float32(1.0), modalities=tuple(MODALITIES),
+    res = rollout_stage.causal_rollout(store, ids, pol, _encode, jnp.float32(1.0), modalities=tuple(MODALITIES),
                                   batch_size=64, progress=False, env=env)
     assert list(res) == list(MODALITIES)
     seen = np.stack(pol.seen)                                           # [Q, 7 * 2 items, 3]
@@ -218,7 +220,7 @@ def test_pipeline_rollout_compiles_once_for_batches_of_one_shape(d2):
     env = _CountingEnv(d2["env"])
     # two batches of the same shapes (the same two episodes twice, batch_size 2)
     ids = np.array([d2["ids"][0], d2["ids"][1]] * 2)
-    pipeline.causal_rollout(store, ids, _HostPolicy(), _encode, jnp.float32(1.0), batch_size=2, progress=False,
+    rollout_stage.causal_rollout(store, ids, _HostPolicy(), _encode, jnp.float32(1.0), batch_size=2, progress=False,
                             env=env)
     assert env.n == {"reset": 1, "observe": 1, "step": 1}, env.n
 

@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from brainvla_jax import evaluate, pipeline, rollout
+from brainvla_jax import evaluate, rollout
+from brainvla_jax.stages import build
 from brainvla_jax.data.episodes import EpisodeStore
 from brainvla_jax.policy import Observation
 
@@ -14,7 +15,7 @@ RENDER, OBS = 64, 56  # small frames: these tests check the protocol, not image 
 
 def _setup(path, n=None):
     store = EpisodeStore(path)
-    env = pipeline.StoreEnv.for_store(store, render_size=RENDER, obs_size=OBS)
+    env = build.StoreEnv.for_store(store, render_size=RENDER, obs_size=OBS)
     ids = np.arange(len(store)) if n is None else np.arange(min(n, len(store)))
     eps = [store.episode(int(k)) for k in ids]
     spikes = {s: store.session_spikes(s) for s in {e["session"] for e in eps}}
@@ -37,7 +38,7 @@ def test_gt_action_policy_reproduces_gt_replay(debug_stores, ds):
     fn = rollout.make_jax_rollout(spec, None, rollout.replay_apply)
     A = eps[0]["action"].shape[1]
     out = fn(None, jnp.asarray(_gt_actions(eps, batch.n_queries, A)), env.params, rollout.shard_batch(batch, None))
-    meas = pipeline.rollout_meas(ds, jax.tree.map(np.asarray, out["meas"]))
+    meas = build.rollout_meas(ds, jax.tree.map(np.asarray, out["meas"]))
     # the simulated measurements equal the stored GT replay bin for bin
     for i, e in enumerate(eps):
         n = int(e["length"])
@@ -46,7 +47,7 @@ def test_gt_action_policy_reproduces_gt_replay(debug_stores, ds):
     # the open-loop replay (no rendering, no encoder) gives the same simulated measurements
     rep = rollout.make_open_loop_replay(spec)(env.params, jnp.asarray(_gt_actions(eps, batch.n_queries, A)),
                                              rollout.shard_batch(batch, None))
-    for k, v in pipeline.rollout_meas(ds, jax.tree.map(np.asarray, rep["meas"])).items():
+    for k, v in build.rollout_meas(ds, jax.tree.map(np.asarray, rep["meas"])).items():
         np.testing.assert_array_equal(v, meas[k])
     res = evaluate.score(ds, eps, np.asarray(out["action"]), meas, method="gt")
     assert res.sr_pooled == 1.0 and res.n_scored > 0

@@ -3,7 +3,7 @@
 - GT replay: the predicted series are computed from the **recorded positions** of the FALCON files (roll, pinch,
   scoop, thumb are recorded-unit pose coordinates; the hand reference point by C MuJoCo forward kinematics;
   the item by the paper's attach rule re-implemented here), the GT series are the store's; SR = 1.00.
-- The baselines' open-loop replay (``pipeline.replay_and_score``, what gives Wiener/LSTM/POYO their SR): GT
+- The baselines' open-loop replay (``baselines_stage.replay_and_score``, what gives Wiener/LSTM/POYO their SR): GT
   velocities give SR = 1.00 on D1 and D2, zero velocities the SR computed by hand from the initial state.
 """
 
@@ -11,7 +11,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from brainvla_jax import evaluate, metrics, pipeline
+from brainvla_jax import evaluate, metrics
+from brainvla_jax.stages import baselines as baselines_stage
+from brainvla_jax.stages import build
 from brainvla_jax.data import instructions as instr
 from brainvla_jax.data.episodes import EpisodeStore
 from brainvla_jax.envs import d1_hand
@@ -22,7 +24,7 @@ GRASP_DIST, CLOSURE = 0.065, 0.6
 
 @pytest.fixture(scope="module")
 def recordings(debug_stores):
-    recs = pipeline.load_split_recordings(debug_stores["data"], "h1", progress=False)
+    recs = build.load_split_recordings(debug_stores["data"], "h1", progress=False)
     return {r.session_id: r for rs in recs.values() for r in rs}
 
 
@@ -99,7 +101,7 @@ def test_gt_replay_scores_sr_one_from_recorded_positions(debug_stores, recording
 
 
 def test_d2_gt_endpoints_from_recorded_positions(debug_stores):
-    recs = pipeline.load_split_recordings(debug_stores["data"], "m2", progress=False)
+    recs = build.load_split_recordings(debug_stores["data"], "m2", progress=False)
     recs = {r.session_id: r for rs in recs.values() for r in rs}
     eps, _ = _episodes(debug_stores["m2"])
     L = max(int(e["length"]) for e in eps)
@@ -124,7 +126,7 @@ def test_baseline_replay_of_gt_velocities_scores_sr_one(debug_stores, ds):
     with EpisodeStore(debug_stores[ds]) as store:
         ids = np.arange(len(store))
         eps = [store.episode(int(k)) for k in ids]
-        res = pipeline.replay_and_score(store, ids, _gt(eps), method="gt")
+        res = baselines_stage.replay_and_score(store, ids, _gt(eps), method="gt")
     assert res.sr_pooled == 1.0 and res.n_scored >= len(eps)
     assert res.r2_mean == pytest.approx(1.0)
     if ds == "h1":
@@ -159,7 +161,7 @@ def test_baseline_replay_of_zero_velocities_scores_the_hand_computed_sr(debug_st
     with EpisodeStore(debug_stores[ds]) as store:
         ids = np.arange(len(store))
         eps = [store.episode(int(k)) for k in ids]
-        res = pipeline.replay_and_score(store, ids, [np.zeros_like(a) for a in _gt(eps)], method="zero")
+        res = baselines_stage.replay_and_score(store, ids, [np.zeros_like(a) for a in _gt(eps)], method="zero")
         hand = _zero_policy_by_hand(ds, eps, store.pose_map)
     if ds == "h1":
         got = [sg["success"] for ep in res.per_episode for sg in ep["segments"]]

@@ -1,8 +1,8 @@
-"""Stage C as the pipeline runs it: the step ``pipeline.stage_c`` builds (its real encoder, its real
+"""Stage C as the pipeline runs it: the step ``stages.encoder.stage_c`` builds (its real encoder, its real
 multi-positive alignment loss, its λ) is checked against finite differences of L_action + λ·L_align, and it
 lowers the loss over a few steps on a debug-store batch.
 
-The step is captured from inside ``pipeline.stage_c`` (a spy around ``vla_bridge.train.make_stage_c_step``
+The step is captured from inside ``stages.encoder.stage_c`` (a spy around ``vla_bridge.train.make_stage_c_step``
 records what the pipeline passes and the first batch it feeds), so the test sees exactly what production runs.
 """
 
@@ -14,8 +14,8 @@ import numpy as np
 import optax
 import pytest
 
-from brainvla_jax import pipeline
 from brainvla_jax.config import get_pipeline
+from brainvla_jax.stages import encoder as encoder_stage
 
 LAMBDA = 1.0  # large enough that the alignment term is far above float32 finite-difference noise
 
@@ -44,7 +44,7 @@ def captured(debug_stores, debug_policy_m2, tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(vt, "make_stage_c_step", spy)
     try:
-        pipeline.stage_c(cfg, debug_stores["m2"], tmp_path_factory.mktemp("stage_c") / "enc", debug_policy_m2,
+        encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path_factory.mktemp("stage_c") / "enc", debug_policy_m2,
                          objective="both", steps=1, progress=False)
     finally:
         mp.undo()

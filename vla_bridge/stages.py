@@ -1,4 +1,4 @@
-"""The torch halves of the pipeline stages (``brainvla_jax.pipeline`` calls these; the JAX core never
+"""The torch halves of the pipeline stages (``brainvla_jax.stages`` call these; the JAX core never
 imports torch itself).
 
 - :func:`default_device` — CUDA when available, else CPU; bf16 weights on CUDA.

@@ -1,7 +1,7 @@
 """The Table 1 baselines: a registry of names, their table labels and how the binned ones are trained.
 
 Every baseline decodes the held-out test sessions causally from the same binned inputs and splits; the
-pipeline (:func:`brainvla_jax.pipeline.run_baselines`) scores R² in velocity units and open-loop replay SR.
+pipeline (:func:`brainvla_jax.stages.baselines.run_baselines`) scores R² in velocity units and open-loop replay SR.
 Labels say "transductive" where unlabelled held-out neural data are used (CycleGAN+WF, NoMAD-inspired:
 alignment training on the test session's activity; SPINT: unit embeddings from it, no gradient updates), and
 the NDT3-style row says that its previous-behaviour inputs are the model's own predictions.

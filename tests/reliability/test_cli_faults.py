@@ -65,11 +65,11 @@ def test_debug_flag_shows_the_traceback(tmp_path):
 
 
 def test_a_real_bug_keeps_its_traceback(monkeypatch, tmp_path, debug_stores):
-    from brainvla_jax import pipeline
+    from brainvla_jax import report
 
     def boom(*a, **k):
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr(pipeline, "render_episode", boom)
+    monkeypatch.setattr(report, "render_episode", boom)
     r = invoke("render", "--store", debug_stores["m2"], "--out", tmp_path / "x.gif")
     assert r.exit_code == 1 and isinstance(r.exception, RuntimeError)

@@ -137,7 +137,7 @@ def test_video_failure_mid_write_keeps_the_old_gif_and_no_temporaries(tmp_path, 
 
 
 def test_export_frames_into_a_folder_being_exported_fails_at_once(debug_stores, tmp_path):
-    from brainvla_jax import pipeline
+    from brainvla_jax import report
 
     out = tmp_path / "frames"
     (out / "s").mkdir(parents=True)
@@ -149,7 +149,7 @@ def test_export_frames_into_a_folder_being_exported_fails_at_once(debug_stores, 
     try:
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(ValueError, match="another process is writing the frame export"):
-            pipeline.export_frames(debug_stores["m2"], out, max_frames=1)
+            report.export_frames(debug_stores["m2"], out, max_frames=1)
     finally:
         holder.kill()
         holder.wait()

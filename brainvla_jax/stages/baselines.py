@@ -1,0 +1,192 @@
+"""The Table 1 baselines as a stage: train each on the training split, decode the test sessions causally, score R²
+and the open-loop replay SR (specs/baselines.md).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from brainvla_jax.data.episodes import EpisodeStore
+from brainvla_jax.stages.build import (StoreEnv, _episode_segments, limit_episodes, rollout_meas, session_arrays,
+                                      sessions_of)
+from brainvla_jax.stages.rollout import score_rollouts
+
+
+def replay_and_score(store: EpisodeStore, eps: np.ndarray, pred_by_episode: list[np.ndarray], method: str,
+                     env: StoreEnv | None = None, batch_size: int = 64):
+    """Open-loop replay of decoded per-bin velocities through the env (no visual feedback), then score.
+
+    This is how the baselines get a success rate (specs/baselines.md): the decoded velocities drive the
+    simulated replay from the recorded initial state; D1 success reads the simulated item/target distances.
+    """
+    import jax.numpy as jnp
+
+    from brainvla_jax import rollout
+
+    env = env or StoreEnv.for_store(store)
+    episodes = [store.episode(int(k)) for k in eps]
+    spikes = {s: store.session_spikes(s) for s in {e["session"] for e in episodes}}
+    L = max(int(e["length"]) for e in episodes)
+    A = episodes[0]["action"].shape[1]
+    acts_all = np.zeros((len(episodes), L, A), np.float32)
+    for i, p in enumerate(pred_by_episode):
+        acts_all[i, :len(p)] = p
+    meas_all = None
+    if store.dataset == "h1":
+        meas_parts = []
+        spec, fn = None, None
+        for lo in range(0, len(episodes), batch_size):
+            chunk_eps = episodes[lo:lo + batch_size]
+            batch, maxsp = rollout.pack_episodes(chunk_eps, spikes, env.make_init)
+            batch, n_real = rollout.pad_batch(batch, batch_size if len(episodes) > batch_size else 1)
+            if fn is None:
+                spec = rollout.RolloutSpec(env=env, n_units=store.n_units, max_spikes=64)
+                fn = _replay_fn(spec)
+            Q = batch.n_queries
+            acts = np.zeros((batch.n_episodes, Q * 8, A), np.float32)
+            acts[:n_real, :min(L, Q * 8)] = acts_all[lo:lo + n_real, :Q * 8]
+            out = fn(env.params, jnp.asarray(acts), rollout.shard_batch(batch, None))
+            m = rollout_meas(store.dataset, out["meas"])
+            meas_parts.append({k: np.asarray(v)[:n_real] for k, v in m.items()})
+        Lm = max(p["d_item"].shape[1] for p in meas_parts)
+        meas_all = {k: np.concatenate([np.pad(p[k], ((0, 0), (0, Lm - p[k].shape[1])), constant_values=np.nan)
+                                       for p in meas_parts]) for k in meas_parts[0]}
+    return score_rollouts(store.dataset, {"full": (episodes, {"action": acts_all, "meas": meas_all})}, method)["full"]
+
+
+_REPLAY_FNS: dict = {}
+
+
+def _replay_fn(spec):
+    """One jitted open-loop replay per env (``rollout.make_open_loop_replay``), reused across calls."""
+    from brainvla_jax import rollout
+
+    key = (id(spec.env), spec.chunk)
+    if key not in _REPLAY_FNS:
+        _REPLAY_FNS[key] = rollout.make_open_loop_replay(spec)
+    return _REPLAY_FNS[key]
+
+
+def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progress: bool = True) -> list[dict]:
+    """Train each baseline on the training split (early stopping on validation), decode the test sessions
+    causally, score R² and open-loop replay SR. Writes ``baselines.md/.csv/.json`` into ``out``."""
+    from brainvla_jax import evaluate
+    from brainvla_jax.baselines import resolve_baselines
+
+    which = resolve_baselines(which)  # unknown names fail before any training ("did you mean")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = EpisodeStore(store_path)
+    env = StoreEnv.for_store(store)
+    arrays = {s: session_arrays(store, s) for s in store.sessions}
+    tr = [arrays[s] for s in sessions_of(store, "train")]
+    va = [arrays[s] for s in sessions_of(store, "val")]
+    test_sessions = sessions_of(store, "test")
+    test_eps = limit_episodes(store, store.episode_ids("test"), cfg.max_test_episodes)
+    results = []
+    for name in which:
+        t0 = time.time()
+        if name == "wiener":
+            from brainvla_jax.baselines import wiener
+
+            model = wiener.fit_wiener([(a["counts"], a["velocity"], a["mask"]) for a in tr])
+            pred = {s: np.asarray(wiener.predict_wiener(model, arrays[s]["counts"])) for s in test_sessions}
+            label = "Wiener filter"
+        elif name == "lstm":
+            from brainvla_jax.baselines import lstm
+
+            lcfg = lstm.LSTMConfig(hidden=cfg.lstm_hidden, max_epochs=cfg.baseline_epochs,
+                                   patience=cfg.baseline_patience,
+                                   steps_per_epoch=None if cfg.baseline_steps_per_epoch is None
+                                   else min(50, cfg.baseline_steps_per_epoch))
+            st, _ = lstm.train_lstm([(a["counts"], a["velocity"], a["mask"]) for a in tr],
+                                    [(a["counts"], a["velocity"], a["mask"]) for a in va], lcfg, progress=progress)
+            pred = {s: lstm.predict_lstm(st, arrays[s]["counts"]) for s in test_sessions}
+            label = "RNN (LSTM)"
+        elif name == "poyo":
+            pred = _poyo_predict(cfg, store, test_sessions, out / "poyo", progress=progress)
+            label = "POYO"
+        else:  # CycleGAN+WF, NoMAD-inspired, SPINT, NDT2-style, NDT3-style (brainvla_jax.baselines)
+            from brainvla_jax import baselines
+
+            segs = _episode_segments(store, arrays)
+            pred = baselines.train_and_decode(name, cfg, [{**a, "segments": segs[s]} for s, a in zip(
+                sessions_of(store, "train"), tr)], [{**a, "segments": segs[s]} for s, a in zip(
+                sessions_of(store, "val"), va)], {s: {"counts": arrays[s]["counts"], "segments": segs[s]}
+                                                  for s in test_sessions}, out / name, progress=progress)
+            label = baselines.BASELINES[name].label
+        preds = []
+        for k in test_eps:
+            e = store.episode(int(k))
+            preds.append(pred[e["session"]][int(e["start_bin"]):int(e["stop_bin"])])
+        res = replay_and_score(store, test_eps, preds, method=label, env=env)
+        row = res.row()
+        row["train_seconds"] = round(time.time() - t0, 1)
+        results.append(row)
+        evaluate.save_json(res.to_json(), out / f"{name}.json")
+    evaluate.write_table(results, out, "baselines", title=f"Baselines on {store.dataset} test sessions")
+    store.close()
+    return results
+
+
+def _poyo_predict(cfg, store: EpisodeStore, test_sessions, run_dir: Path, progress=True) -> dict:
+    """Train the POYO baseline (spike encoder + readout, MSE) and decode every bin of the test sessions."""
+    import dataclasses
+
+    import jax
+
+    from brainvla_jax.baselines import poyo
+    from brainvla_jax.data import windows
+    from brainvla_jax.data.samples import StoreSampler
+
+    D = 7 if store.dataset == "h1" else 2
+    pcfg = poyo.poyo_config(cfg.encoder, out_dim=D)
+    pcfg = dataclasses.replace(pcfg, encoder=dataclasses.replace(pcfg.encoder, n_units=max(pcfg.encoder.n_units, store.n_units))) \
+        if hasattr(pcfg.encoder, "n_units") else pcfg
+    bs = 32 if cfg.name.startswith("paper") else min(32, cfg.stage_c_batch)
+    train = StoreSampler(store, "train", bs, seed=0, require_instruction=False)
+    val = StoreSampler(store, "val", bs, seed=1, require_instruction=False)
+    vel = store.column("bins", "action")
+    scale = np.nanstd(vel[train.data.rows], axis=0) + 1e-8  # targets in units of the training std (ours)
+
+    def to_batch(s: StoreSampler, step):
+        b = s.batch(step, names=("action", "eval_mask"))
+        return dict(unit=b["unit"], time=b["time"], type=b["type"], mask=b["mask"],
+                    target=(b["action"] / scale)[:, None, :].astype(np.float32),
+                    target_mask=b["eval_mask"][:, None])
+
+    steps_per_epoch = max(1, len(train) // bs)
+    if cfg.baseline_steps_per_epoch is not None:
+        steps_per_epoch = min(steps_per_epoch, cfg.baseline_steps_per_epoch)
+    val_batches = [to_batch(val, i) for i in range(min(8, max(1, len(val) // bs)))]
+    total, every = cfg.baseline_epochs * steps_per_epoch, steps_per_epoch
+    if cfg.poyo_steps is not None:  # (ours) CPU presets: a step budget chosen from learning curves
+        total, every = cfg.poyo_steps, min(cfg.poyo_eval_every, cfg.poyo_steps)
+    tcfg = poyo.POYOTrainConfig(model=pcfg, total_steps=total,
+                                eval_every=every, patience=cfg.baseline_patience,
+                                log_path=str(run_dir / "log.csv"), progress=progress)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model, _ = poyo.train_poyo(lambda step: to_batch(train, step), val_batches, tcfg)
+    fwd = jax.jit(lambda u, t, ty, m: model(u, t, ty, m))
+    preds = {}
+    for s in test_sessions:
+        sp = store.session_spikes(s)
+        T = len(sp.bin_end)
+        out = np.full((T, D), np.nan, np.float32)
+        # decode only the bins that are scored (the test episodes'); every window is causal on its own
+        starts, stops = store.column("episodes", "start_bin"), store.column("episodes", "stop_bin")
+        bins = np.concatenate([np.arange(starts[k], stops[k]) for k in store.episode_ids(session=s)])
+        L = windows.bucket_length(windows.max_window_spikes(sp.spike_times, sp.bin_end[bins]) + 2 * store.n_units)
+        for lo in range(0, len(bins), 256):
+            bb = bins[lo:lo + 256]
+            te = sp.bin_end[bb]
+            tb = windows.tokenize_windows(sp.spike_times, sp.spike_units, store.n_units, te, min_len=L, buckets=(L,))
+            n = len(te)
+            pad = lambda x: np.concatenate([x, np.repeat(x[-1:], 256 - n, 0)]) if n < 256 else x
+            y = np.asarray(fwd(pad(tb.unit), pad(tb.time), pad(tb.type), pad(tb.mask)))[:n, -1, :]
+            out[bb] = y * scale
+        preds[s] = out
+    return preds

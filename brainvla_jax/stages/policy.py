@@ -1,0 +1,124 @@
+"""Stage B: LoRA adaptation of the OpenVLA-OFT policy (language-conditioned) on rendered store frames, and loading
+the trained policy back. The torch half lives in :mod:`vla_bridge` (imported inside the functions).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from brainvla_jax.data.episodes import EpisodeStore
+from brainvla_jax.stages.build import StoreEnv
+
+
+def _vla_config(cfg, store: EpisodeStore):
+    from vla_bridge.config import get_config
+
+    A = 7 if store.dataset == "h1" else 2
+    return get_config(cfg.vla, action_dim=A, proprio_dim=A, image_size=cfg.obs_size)
+
+
+def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fraction: float = 1.0, cfg=None,
+                    split: str = "train", crop: bool = False):
+    """``batch_fn(step)`` for stage B: full GT frames (stage B crops them at random; ``crop=True``: the
+    evaluation's centre crop), raw proprio, raw action chunks and the segment/trial instruction strings."""
+    from brainvla_jax.data import instructions as instr
+    from brainvla_jax.data.samples import FrameRenderer, StoreSampler
+
+    sampler = StoreSampler(store, split, batch_size, seed=seed, fraction=fraction)
+    frames = FrameRenderer(StoreEnv.for_store(store, cfg), crop=crop)
+    strings = instr.instructions(store.dataset)
+
+    names = ("pose", "chunk", "instruction_id", "qpos", "mocap_pos")
+    pool_n = 0 if cfg is None else int(getattr(cfg, "stage_b_pool", 0) or 0)
+    if pool_n > 0:
+        # (ours) a fixed pool of pre-rendered samples (rendered 64 at a time), batches drawn from it per step
+        idx = np.random.default_rng([seed, 12345]).choice(len(sampler), min(pool_n, len(sampler)), replace=False)
+        pool = sampler.arrays(np.sort(idx), names)
+        imgs = [np.asarray(frames(pool["qpos"][i:i + 64], pool["mocap_pos"][i:i + 64]))
+                for i in range(0, len(idx), 64)]
+        pool["images"] = np.concatenate(imgs)
+
+        def batch_fn(step: int) -> dict:
+            k = np.random.default_rng([seed, int(step)]).integers(0, len(pool["images"]), batch_size)
+            return dict(images=pool["images"][k], proprio=pool["pose"][k].astype(np.float32),
+                        actions=pool["chunk"][k].astype(np.float32),
+                        instructions=[strings[i] for i in pool["instruction_id"][k]])
+
+        return batch_fn
+
+    def batch_fn(step: int) -> dict:
+        b = sampler.batch(step, with_tokens=False, names=names)
+        return dict(images=frames(b["qpos"], b["mocap_pos"]), proprio=b["pose"].astype(np.float32),
+                    actions=b["chunk"].astype(np.float32), instructions=[strings[i] for i in b["instruction_id"]])
+
+    return batch_fn
+
+
+def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=False, progress=True,
+                 fraction: float = 1.0, force: bool = False):
+    """`brainvla train-policy` (stage B). Tiny presets start from a randomly initialised policy of the real
+    architecture; paper presets load a local OpenVLA-7B directory (``base``)."""
+    from vla_bridge import stages
+    from brainvla_jax.train import rundir
+    from vla_bridge.train import StageBConfig, train_stage_b
+
+    store = EpisodeStore(store_path)
+    n_steps = rundir.count(steps, cfg.stage_b_steps)
+    dev = stages.default_device()
+    model, tok = stages.initial_policy(_vla_config(cfg, store), base, dev)
+    scfg = StageBConfig(steps=n_steps, batch_size=cfg.stage_b_batch, lr=cfg.stage_b_lr,
+                        lora=lora, full_backbone=lora and cfg.stage_b_backbone == "full", loss=cfg.stage_b_loss,
+                        save_every=min(cfg.ckpt_every, n_steps),
+                        bf16=dev.type == "cuda", dataset_name=f"brainvla_{store.dataset}")
+    eval_fn = None
+    if cfg.stage_b_eval_batches:
+        # (ours) early stopping on validation: teacher-forced L1/R² on fixed batches of each split
+        evb = {}
+        for k, split in enumerate(("train", "val", "test")):
+            try:
+                import dataclasses as _dc
+
+                bf = stage_b_batches(store, scfg.batch_size, seed=100 + k, cfg=_dc.replace(cfg, stage_b_pool=0),
+                                     split=split, crop=True)
+            except ValueError:
+                continue  # a split without samples
+            evb[split] = [bf(i) for i in range(cfg.stage_b_eval_batches)]
+        if "val" in evb:
+            eval_fn = stages.stage_b_eval_fn(tok, store.stats, evb)
+    inputs = dict(preset=rundir.config_without(cfg, "stage_b_steps"), data=rundir.store_identity(store),
+                  fraction=fraction)
+    res = train_stage_b(model, tok, stage_b_batches(store, scfg.batch_size, fraction=fraction, cfg=cfg), store.stats, out, scfg,
+                        resume=resume, base_dir=base, progress=progress, eval_fn=eval_fn,
+                        patience=cfg.stage_b_patience, inputs=inputs, force=force)
+    final = Path(out) / "final"
+    if res["best_checkpoint"] is not None:
+        _link_final(Path(res["best_checkpoint"]), final)
+    store.close()
+    return res
+
+
+def _link_final(ck: Path, final: Path):
+    """Point ``final`` at the last checkpoint: a *relative* symlink (the run directory can be moved), swapped
+    in atomically; a copy where links fail."""
+    import os
+    import shutil
+
+    from brainvla_jax import outputs
+
+    tmp = outputs.temp_name(final)
+    try:
+        os.symlink(os.path.relpath(ck.resolve(), final.parent.resolve()), tmp, target_is_directory=True)
+    except OSError:
+        shutil.copytree(ck, tmp)
+    if final.is_dir() and not final.is_symlink():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+
+
+def load_trained_policy(policy_dir, store: EpisodeStore, conditioning="auto"):
+    """A frozen :class:`vla_bridge.policy.TorchVLAPolicy` from a stage B directory (its ``final`` if present)."""
+    from vla_bridge import stages
+
+    return stages.load_frozen_policy(policy_dir, store.stats, {"h1": "d1", "m2": "d2"}[store.dataset], conditioning)
