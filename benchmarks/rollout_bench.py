@@ -48,7 +48,7 @@ def main(argv=None):
     from flax import nnx
 
     from brainvla_jax import rollout
-    from brainvla_jax.stages import build
+    from brainvla_jax import datasets
     from brainvla_jax.data.episodes import EpisodeStore
     from brainvla_jax.encoder.model import SpikeEncoder, encoder_config
     from brainvla_jax.policy import JaxMLPPolicy
@@ -57,7 +57,7 @@ def main(argv=None):
         a.batches, a.queries, a.repeats, a.cpu_worlds = "8,16", 4, 1, 8
     batches = [int(b) for b in a.batches.split(",")]
     store = EpisodeStore(a.store)
-    env = build.StoreEnv.for_store(store)
+    env = datasets.store_env(store)
     eps = [store.episode(int(k)) for k in store.episode_ids("test")]
     spikes = {s: store.session_spikes(s) for s in {e["session"] for e in eps}}
     A = eps[0]["action"].shape[1]
@@ -207,7 +207,7 @@ def cpu_denominator(store, env, eps, worlds, Q, pol, encode, eparams, spikes):
     from brainvla_jax import rollout
     from brainvla_jax.envs import render
 
-    m = env.mj_model
+    m = env.scene.mj_model()
     d = mujoco.MjData(m)
     sel = [eps[i % len(eps)] for i in range(worlds)]
     nthread = os.cpu_count() or 1

@@ -47,13 +47,13 @@ def profile(store_path, batch, queries, encoder, renderer, reps):
     from flax import nnx
 
     from brainvla_jax import rollout
-    from brainvla_jax.stages import build
+    from brainvla_jax import datasets
     from brainvla_jax.data.episodes import EpisodeStore
     from brainvla_jax.encoder.model import SpikeEncoder, encoder_config
     from brainvla_jax.policy import JaxMLPPolicy, Observation
 
     store = EpisodeStore(store_path)
-    env = build.StoreEnv.for_store(store)
+    env = datasets.store_env(store)
     eps = [store.episode(int(k)) for k in store.episode_ids("test")]
     spikes = {s: store.session_spikes(s) for s in {e["session"] for e in eps}}
     sel = [eps[i % len(eps)] for i in range(batch)]

@@ -89,7 +89,9 @@ def _check_store(cfg, store: Path) -> None:
 
     with EpisodeStore(store) as s:
         if s.dataset != cfg.dataset:
-            other = [p for p in PIPELINE_PRESETS if p.endswith("d2" if s.dataset == "m2" else "d1")]
+            from brainvla_jax import datasets
+
+            other = [p for p in PIPELINE_PRESETS if p.endswith(datasets.get_dataset(s.dataset).label.lower())]
             raise ValueError(f"--preset {cfg.name} is for dataset {cfg.dataset}, but the store {store} holds "
                              f"{s.dataset}; use a {s.dataset} preset ({', '.join(other)}) or a {cfg.dataset} store.")
 
@@ -191,8 +193,13 @@ def train_encoder(store: Optional[Path] = typer.Option(None, help="episode store
         _check_store(cfg, store)
     if policy is not None and not policy.is_dir():
         raise ValueError(f"--policy {policy} is not a directory; give a stage B policy directory (`brainvla train-policy --out`)")
-    res = encoder_stage.train_encoder(cfg, store=store, out=out, policy_dir=policy, objective=objective, data=data,
-                                      steps=steps, resume=resume, force=force)
+    if objective == "poyo":  # the POYO baseline, run by the baselines stage
+        from brainvla_jax.stages import baselines as baselines_stage
+
+        res = baselines_stage.train_poyo(cfg, store=store, out=out, data=data)
+    else:
+        res = encoder_stage.train_encoder(cfg, store=store, out=out, policy_dir=policy, objective=objective,
+                                          data=data, steps=steps, resume=resume, force=force)
     if res is not None:
         typer.echo(res)
 

@@ -13,10 +13,10 @@ import numpy as np
 
 from brainvla_jax import outputs
 from brainvla_jax.data.episodes import EpisodeStore
-from brainvla_jax.stages import build
+from brainvla_jax import datasets
 
 #: Paper labels of the datasets.
-LABEL = {"h1": "D1", "m2": "D2"}
+LABEL = {k: s.label for k, s in datasets.DATASETS.items()}  # "h1" -> "D1", "m2" -> "D2"
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -143,7 +143,8 @@ def plot_report(store: EpisodeStore, scored: dict, results: dict, out: Path):
     """Per-dimension R² bars (per variant), per-task SR (D1), and a GT-vs-predicted trajectory plot."""
     plt = pyplot()
 
-    names = ("tx", "ty", "tz", "roll", "pinch", "scoop", "thumb") if store.dataset == "h1" else ("index", "mrs")
+    spec = datasets.get_dataset(store.dataset)
+    names = spec.dim_labels
     fig, ax = plt.subplots(figsize=(7, 3))
     w = 0.8 / max(1, len(scored))
     for i, (v, r) in enumerate(scored.items()):
@@ -156,9 +157,9 @@ def plot_report(store: EpisodeStore, scored: dict, results: dict, out: Path):
     fig.tight_layout()
     outputs.save_figure(fig, out / "per_dimension_r2.png", dpi=120)
     plt.close(fig)
-    if store.dataset == "h1":
+    if spec.tasks:  # per-task SR (D1)
         fig, ax = plt.subplots(figsize=(7, 3))
-        tasks = ("Reach", "Orient", "Shape", "Grasp", "Carry", "Orient2", "Release")
+        tasks = spec.tasks
         for i, (v, r) in enumerate(scored.items()):
             ax.bar(np.arange(len(tasks)) + i * w, [r.per_task_sr.get(t, {}).get("pooled", np.nan) for t in tasks],
                    width=w, label=v)
@@ -192,7 +193,7 @@ def save_videos(store: EpisodeStore, result, out: Path, n: int = 2, stride: int 
     from brainvla_jax.data import episodes as E
     from brainvla_jax.data.samples import FrameRenderer
 
-    env = env or build.StoreEnv.for_store(store)
+    env = env or datasets.store_env(store)
     frames = FrameRenderer(env, crop=True)
     episodes, o = result
     paths = []
@@ -200,7 +201,7 @@ def save_videos(store: EpisodeStore, result, out: Path, n: int = 2, stride: int 
         e = episodes[i]
         L = int(e["length"])
         acts = np.nan_to_num(o["action"][i, :L]).astype(np.float32)
-        rep = E.gt_replay(env.params[0], env.make_init(e), acts)
+        rep = E.gt_replay(env.params.env, env.make_init(e), acts)
         idx = np.arange(0, L, stride)
         imgs = np.asarray(frames(rep["qpos"][idx], rep["mocap_pos"][idx]))
         gif = out / f"rollout_{e['session']}_trial{int(e['trial'])}.gif"
@@ -222,7 +223,7 @@ def render_episode(store_path, session, episode, out, camera="front"):
     if not 0 <= episode < len(eps):
         raise ValueError(f"episode {episode} out of range: session has {len(eps)} episodes")
     e = store.episode(int(eps[episode]))
-    env = build.StoreEnv(store.dataset, pose_map=store.pose_map, camera=camera)
+    env = datasets.store_env(store, render_size=256, obs_size=224, camera=camera)
     imgs = np.asarray(FrameRenderer(env, crop=True)(e["qpos"][::2], e["mocap_pos"][::2]))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -253,7 +254,7 @@ def export_frames(store_path, out_dir, max_frames=64):
     store = EpisodeStore(store_path)
     n = 0
     with outputs.exclusive(out_dir, "frame export"):
-        fr = FrameRenderer(build.StoreEnv.for_store(store), crop=True)
+        fr = FrameRenderer(datasets.store_env(store), crop=True)
         for k in range(len(store)):
             e = store.episode(k)
             idx = np.linspace(0, int(e["length"]) - 1, min(max_frames, int(e["length"]))).astype(int)

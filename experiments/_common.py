@@ -25,12 +25,14 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 from brainvla_jax.report import LABEL, ROW_KEYS  # noqa: E402,F401 (LABEL: the scripts' dataset labels)
 from brainvla_jax.stages.cache import FAMILIES, Context  # noqa: E402
 
-DATASETS = ("h1", "m2")
-_ALIASES = {"d1": "h1", "d2": "m2", "h1": "h1", "m2": "m2"}
-#: Paper labels of the D1 action dimensions (x, y, z, roll, then the three finger/grasp dims) and of D2's.
-DIM_NAMES = {"h1": ("x", "y", "z", "roll", "pinch", "scoop", "thumb"), "m2": ("index", "mrs")}
+from brainvla_jax import datasets as _datasets  # noqa: E402
+
+DATASETS = tuple(_datasets.DATASETS)
+_ALIASES = {**{k: k for k in DATASETS}, **{s.label.lower(): k for k, s in _datasets.DATASETS.items()}}
+#: Report labels of each dataset's action dimensions (``DatasetSpec.dim_labels``: the scene's joint names).
+DIM_NAMES = {k: s.dim_labels for k, s in _datasets.DATASETS.items()}
 #: D1 task types in the paper's order.
-D1_TASKS = ("Reach", "Orient", "Shape", "Grasp", "Carry", "Orient2", "Release")
+D1_TASKS = _datasets.D1_TASKS
 
 
 # --------------------------------------------------------------------------------------------------------------

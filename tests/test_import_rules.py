@@ -24,9 +24,6 @@ PKG = ROOT / "brainvla_jax"
 
 #: the only modules that may import matplotlib
 ALLOWED_MATPLOTLIB = {"brainvla_jax.report"}
-#: (transitional) the module that draws the plots on main today; its plotting moves to brainvla_jax.report
-#: (issue 10, item 1) and this entry goes with it
-ALLOWED_MATPLOTLIB_TODAY = {"brainvla_jax.pipeline"}
 #: third-party roots envs may import (plus the standard library and envs itself)
 ENVS_THIRD_PARTY = {"jax", "jaxlib", "mujoco", "numpy", "flax"}
 #: project modules envs may import: the GL backend's child-process server (numpy + mujoco only, kept at the
@@ -164,7 +161,7 @@ def test_no_import_circles():
 
 
 def test_matplotlib_only_in_report():
-    assert set(matplotlib_importers(import_graph())) <= ALLOWED_MATPLOTLIB | ALLOWED_MATPLOTLIB_TODAY
+    assert set(matplotlib_importers(import_graph())) <= ALLOWED_MATPLOTLIB
 
 
 # ----------------------------------------------------------------- each rule sees a planted violation

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from brainvla_jax import rollout
-from brainvla_jax.stages import build
+from brainvla_jax import datasets
 from brainvla_jax.stages import rollout as rollout_stage
 from brainvla_jax.data import windows
 from brainvla_jax.data.episodes import EpisodeStore
@@ -27,7 +27,7 @@ RENDER, OBS = 64, 56  # small frames: the protocol is tested, not image quality
 
 def _setup(path, ids):
     store = EpisodeStore(path)
-    env = build.StoreEnv.for_store(store, render_size=RENDER, obs_size=OBS)
+    env = datasets.store_env(store, render_size=RENDER, obs_size=OBS)
     eps = [store.episode(int(k)) for k in ids]
     # the synthetic spikes lie on a 1 ms grid that meets the 20 ms bin edges, where float32 (on device) and
     # float64 (host reference) may disagree on window membership (windows.window_tokens_jax): move them
@@ -196,7 +196,7 @@ def test_each_modality_row_reaches_the_policy_input(d2):
 
 
 class _CountingEnv:
-    """StoreEnv wrapper counting how often reset / observe / step_chunk are traced."""
+    """envs.Env wrapper counting how often reset / observe / step_chunk are traced."""
 
     def __init__(self, env):
         self._env, self.params, self.n = env, env.params, {"reset": 0, "observe": 0, "step": 0}

@@ -40,6 +40,9 @@ class VLAConfig:
     """
 
     name: str = "paper"
+    # the shapes of released weights: building it needs a local checkpoint directory (``--base``); False for
+    # the tiny presets, which are randomly initialised (an explicit field instead of testing the name)
+    needs_base: bool = True
     timm_model_ids: tuple[str, str] = (DINO_ID, SIGLIP_ID)
     timm_kwargs: tuple[Mapping[str, Any], Mapping[str, Any]] = field(default_factory=lambda: ({}, {}))
     image_size: int = 224
@@ -149,7 +152,7 @@ _PAPER = VLAConfig()
 # (docs/method.md, "Why stage B could not fit").
 _TINY = VLAConfig(name="tiny", timm_kwargs=_tiny_timm_kwargs(), hidden_size=64, intermediate_size=128,
                   num_layers=2, num_heads=4, lora_rank=8, lora_alpha=4,  # (ours) same alpha/r = 0.5
-                  action_queries=True)
+                  action_queries=True, needs_base=False)
 
 #: Named presets. ``-d1``/``-d2`` set action/proprio dims 7/7 and 2/2 (paper D1 / D2); ``debug`` = tiny.
 PRESETS: dict[str, VLAConfig] = {

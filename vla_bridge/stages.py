@@ -41,7 +41,7 @@ def initial_policy(vcfg: VLAConfig, base=None, dev: torch.device | None = None
         loaded = vck.load_openvla_dir(base, device=dev, dtype=_weight_dtype(dev),
                                       action_dim=vcfg.action_dim, proprio_dim=vcfg.proprio_dim)
         return OFTPolicyModel(loaded.cfg, vla=loaded.vla).to(dev), loaded.tokenizer
-    if vcfg.name.startswith("paper"):
+    if vcfg.needs_base:
         raise ValueError("the paper preset needs --base: a local OpenVLA-7B HF directory (config.json, "
                          "model.safetensors.index.json + shards, tokenizer files); nothing is downloaded")
     return build_policy(vcfg, device=dev, seed=0), build_tiny_tokenizer()

@@ -22,9 +22,10 @@ from typing import Literal
 import numpy as np
 
 from brainvla_jax.config import did_you_mean
+from brainvla_jax.datasets import D1_TASKS
 
-#: The paper's seven D1 task labels, in task order.
-TASKS = ("Reach", "Orient", "Shape", "Grasp", "Carry", "Orient2", "Release")
+#: The paper's seven D1 task labels, in task order (defined once, in ``datasets``).
+TASKS = D1_TASKS
 
 _DIRECTIONS = ("clockwise", "counter-clockwise")
 _ACTIONS = ("pinch", "grasp", "scoop")

@@ -135,7 +135,7 @@ class FrameRenderer:
     def __init__(self, env: Env, crop: bool = True):
         from brainvla_jax.envs import sim
 
-        params = env.params if isinstance(env, sim.Env) else _legacy_sim_params(env)
+        params = env.params
         if not crop:  # the full frame resized (stage B random-crops it)
             params = params.replace(crop_area=1.0)
         self._fn = jax.jit(jax.vmap(lambda qpos, mocap: sim.observe_qpos(params, qpos, mocap)))
@@ -144,13 +144,3 @@ class FrameRenderer:
         return self._fn(jnp.asarray(qpos, jnp.float32), jnp.asarray(mocap_pos, jnp.float32))
 
 
-def _legacy_sim_params(env):
-    """``SimParams`` of a ``pipeline.StoreEnv`` (params = (EnvParams, RenderParams) and ``obs_size``).
-
-    Transitional: remove once the pipeline's callers build their env with ``datasets.store_env`` (a typed
-    ``envs.Env``); the only place that reads the old tuple.
-    """
-    from brainvla_jax.envs import sim
-
-    env_params, render_params = env.params
-    return sim.SimParams(env=env_params, render=render_params, obs_size=int(env.obs_size))

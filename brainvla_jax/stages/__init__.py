@@ -1,4 +1,4 @@
-"""The pipeline's stages, one module each (docs/architecture.md): ``build`` (episode store, ``StoreEnv``),
+"""The pipeline's stages, one module each (docs/architecture.md): ``build`` (episode store and its readers),
 ``baselines`` (Table 1 baselines), ``policy`` (stage B), ``encoder`` (stage C), ``rollout`` (causal rollouts,
 ``score_rollouts``, the rollout report) and ``cache`` (cached stage runners shared by the experiment scripts).
 

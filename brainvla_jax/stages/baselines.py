@@ -9,24 +9,27 @@ from pathlib import Path
 
 import numpy as np
 
+from brainvla_jax import datasets, envs
 from brainvla_jax.data.episodes import EpisodeStore
-from brainvla_jax.stages.build import (StoreEnv, _episode_segments, limit_episodes, rollout_meas, session_arrays,
+from brainvla_jax.stages.build import (_episode_segments, limit_episodes, session_arrays,
                                       sessions_of)
 from brainvla_jax.stages.rollout import score_rollouts
 
 
 def replay_and_score(store: EpisodeStore, eps: np.ndarray, pred_by_episode: list[np.ndarray], method: str,
-                     env: StoreEnv | None = None, batch_size: int = 64):
+                     env: envs.Env | None = None, batch_size: int = 64, replay=None):
     """Open-loop replay of decoded per-bin velocities through the env (no visual feedback), then score.
 
     This is how the baselines get a success rate (specs/baselines.md): the decoded velocities drive the
     simulated replay from the recorded initial state; D1 success reads the simulated item/target distances.
+    replay: a ``rollout.make_open_loop_replay`` program of ``env`` built by the caller once for several calls
+    (``run_baselines`` shares one across its baselines); built here, once per call, when not given.
     """
     import jax.numpy as jnp
 
     from brainvla_jax import rollout
 
-    env = env or StoreEnv.for_store(store)
+    env = env or datasets.store_env(store)
     episodes = [store.episode(int(k)) for k in eps]
     spikes = {s: store.session_spikes(s) for s in {e["session"] for e in episodes}}
     L = max(int(e["length"]) for e in episodes)
@@ -35,21 +38,20 @@ def replay_and_score(store: EpisodeStore, eps: np.ndarray, pred_by_episode: list
     for i, p in enumerate(pred_by_episode):
         acts_all[i, :len(p)] = p
     meas_all = None
-    if store.dataset == "h1":
+    if datasets.get_dataset(store.dataset).scored_by_segment:
         meas_parts = []
-        spec, fn = None, None
+        fn = replay
         for lo in range(0, len(episodes), batch_size):
             chunk_eps = episodes[lo:lo + batch_size]
             batch, maxsp = rollout.pack_episodes(chunk_eps, spikes, env.make_init)
             batch, n_real = rollout.pad_batch(batch, batch_size if len(episodes) > batch_size else 1)
             if fn is None:
-                spec = rollout.RolloutSpec(env=env, n_units=store.n_units, max_spikes=64)
-                fn = _replay_fn(spec)
+                fn = rollout.make_open_loop_replay(rollout.RolloutSpec(env=env, n_units=store.n_units, max_spikes=64))
             Q = batch.n_queries
             acts = np.zeros((batch.n_episodes, Q * 8, A), np.float32)
             acts[:n_real, :min(L, Q * 8)] = acts_all[lo:lo + n_real, :Q * 8]
             out = fn(env.params, jnp.asarray(acts), rollout.shard_batch(batch, None))
-            m = rollout_meas(store.dataset, out["meas"])
+            m = datasets.get_dataset(store.dataset).store_meas(out["meas"])
             meas_parts.append({k: np.asarray(v)[:n_real] for k, v in m.items()})
         Lm = max(p["d_item"].shape[1] for p in meas_parts)
         meas_all = {k: np.concatenate([np.pad(p[k], ((0, 0), (0, Lm - p[k].shape[1])), constant_values=np.nan)
@@ -57,17 +59,21 @@ def replay_and_score(store: EpisodeStore, eps: np.ndarray, pred_by_episode: list
     return score_rollouts(store.dataset, {"full": (episodes, {"action": acts_all, "meas": meas_all})}, method)["full"]
 
 
-_REPLAY_FNS: dict = {}
+def train_poyo(cfg, store=None, out=None, data=None, progress: bool = True) -> dict:
+    """`brainvla train-encoder --objective poyo`: the POYO baseline as its own run (train, decode, score).
 
+    store: an episode store; or data: a FALCON folder, whose store is then built into ``out``.
+    """
+    from brainvla_jax.stages.build import build_store
 
-def _replay_fn(spec):
-    """One jitted open-loop replay per env (``rollout.make_open_loop_replay``), reused across calls."""
-    from brainvla_jax import rollout
-
-    key = (id(spec.env), spec.chunk)
-    if key not in _REPLAY_FNS:
-        _REPLAY_FNS[key] = rollout.make_open_loop_replay(spec)
-    return _REPLAY_FNS[key]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if store is None:
+        if data is None:
+            raise ValueError("train-encoder --objective poyo needs --store (an episode store) or --data (a "
+                             "FALCON folder; the store is then built into the output folder)")
+        store = build_store(data, cfg.dataset, out / "episodes.h5", progress=progress)
+    return run_baselines(cfg, store, out, which=["poyo"], progress=progress)[0]
 
 
 def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progress: bool = True) -> list[dict]:
@@ -80,7 +86,11 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     store = EpisodeStore(store_path)
-    env = StoreEnv.for_store(store)
+    env = datasets.store_env(store)
+    from brainvla_jax import rollout
+
+    # one open-loop replay program for every baseline of this store (built once, reused across calls)
+    replay = rollout.make_open_loop_replay(rollout.RolloutSpec(env=env, n_units=store.n_units, max_spikes=64))
     arrays = {s: session_arrays(store, s) for s in store.sessions}
     tr = [arrays[s] for s in sessions_of(store, "train")]
     va = [arrays[s] for s in sessions_of(store, "val")]
@@ -122,7 +132,7 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
         for k in test_eps:
             e = store.episode(int(k))
             preds.append(pred[e["session"]][int(e["start_bin"]):int(e["stop_bin"])])
-        res = replay_and_score(store, test_eps, preds, method=label, env=env)
+        res = replay_and_score(store, test_eps, preds, method=label, env=env, replay=replay)
         row = res.row()
         row["train_seconds"] = round(time.time() - t0, 1)
         results.append(row)
@@ -142,11 +152,11 @@ def _poyo_predict(cfg, store: EpisodeStore, test_sessions, run_dir: Path, progre
     from brainvla_jax.data import windows
     from brainvla_jax.data.samples import StoreSampler
 
-    D = 7 if store.dataset == "h1" else 2
+    D = datasets.get_dataset(store.dataset).action_dim
     pcfg = poyo.poyo_config(cfg.encoder, out_dim=D)
     pcfg = dataclasses.replace(pcfg, encoder=dataclasses.replace(pcfg.encoder, n_units=max(pcfg.encoder.n_units, store.n_units))) \
         if hasattr(pcfg.encoder, "n_units") else pcfg
-    bs = 32 if cfg.name.startswith("paper") else min(32, cfg.stage_c_batch)
+    bs = cfg.poyo_batch_size
     train = StoreSampler(store, "train", bs, seed=0, require_instruction=False)
     val = StoreSampler(store, "val", bs, seed=1, require_instruction=False)
     vel = store.column("bins", "action")

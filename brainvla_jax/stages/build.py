@@ -1,6 +1,6 @@
 """Stage A: the episode store. Building it from a FALCON tree, reading sessions and episodes back out of it
-(binned arrays for the baselines, the sessions of a split, an even subset of episodes), and the env + renderer of
-its scene (:class:`StoreEnv`) that every later stage steps and draws.
+(binned arrays for the baselines, the sessions of a split, an even subset of episodes). The env + renderer of a
+store's scene is ``datasets.store_env(store, cfg)`` (a typed ``envs.Env``).
 """
 
 from __future__ import annotations
@@ -33,70 +33,6 @@ def build_store(data: str | Path, dataset: str, out: str | Path, progress: bool 
     with outputs.exclusive(out, "episode store"):  # a concurrent build of the same store fails before reading
         recs = load_split_recordings(data, dataset, progress)
         return episodes.build_from_recordings(recs, out, dataset=dataset, progress=progress, force=force)
-
-
-class StoreEnv:
-    """The env + renderer of a store's scene as one pytree of params and pure functions (for rollout.py).
-
-    ``params`` = (EnvParams, RenderParams); functions take it first: reset, step_chunk, proprio, observe.
-    """
-
-    def __init__(self, dataset: str, pose_map=None, mode: str = "kinematic", camera: str = "front",
-                 render_size: int = 256, obs_size: int = 224):
-        import jax.numpy as jnp
-
-        from brainvla_jax.envs import core, d1_hand, d2_fingers, render
-
-        self.dataset = dataset
-        if dataset == "h1":
-            pm = None if pose_map is None else core.PoseMap(scale=jnp.asarray(pose_map[0], jnp.float32),
-                                                           offset=jnp.asarray(pose_map[1], jnp.float32))
-            ep = d1_hand.make_params(mode=mode, pose_map=pm)
-            self.mj_model = d1_hand.mj_model()
-        else:
-            ep = d2_fingers.make_params(mode=mode)
-            self.mj_model = d2_fingers.mj_model()
-        self.scene = "d1" if dataset == "h1" else "d2"
-        rp = render.scene_render_params(self.scene, camera=camera, height=render_size, width=render_size)
-        self.params = (ep, rp)
-        self.render_size, self.obs_size = render_size, obs_size
-        self._core, self._render = core, render
-
-    def reset(self, p, init):
-        return self._core.reset(p[0], init)
-
-    def step_chunk(self, p, state, actions):
-        return self._core.step_chunk(p[0], state, actions)
-
-    def proprio(self, p, state):
-        return self._core.proprio(p[0], state)
-
-    def observe(self, p, state):
-        rgb, _ = self._render.render_state(p[0], p[1], state)
-        return self._render.observation_transform(rgb, out_size=self.obs_size)
-
-    def make_init(self, ep: dict):
-        from brainvla_jax.envs import d1_hand, d2_fingers
-
-        if self.dataset == "h1":
-            return d1_hand.make_init(ep["init_pose"], ep["item_pos"], ep["target_pos"])
-        return d2_fingers.make_init(ep["init_pose"], ep["goal"])
-
-    @classmethod
-    def for_store(cls, store: EpisodeStore, cfg=None, **kw) -> "StoreEnv":
-        """The store's scene; ``cfg`` (a PipelineConfig) sets the render/observation sizes."""
-        if cfg is not None:
-            kw.setdefault("render_size", cfg.render_size)
-            kw.setdefault("obs_size", cfg.obs_size)
-        return cls(store.dataset, pose_map=store.pose_map, **kw)
-
-
-def rollout_meas(dataset: str, meas: dict) -> dict:
-    """Rename rollout measurements to the store's names (D2: x [.., 2] -> x_index, x_mrs)."""
-    if dataset == "m2" and "x" in meas:
-        x = np.asarray(meas["x"])
-        return {"x_index": x[..., 0], "x_mrs": x[..., 1]}
-    return {k: np.asarray(v) for k, v in meas.items()}
 
 
 def session_arrays(store: EpisodeStore, session: str) -> dict:

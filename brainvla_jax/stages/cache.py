@@ -33,6 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from brainvla_jax.stages import baselines as baselines_stage
+from brainvla_jax import datasets
 from brainvla_jax.stages import build, encoder, policy, rollout
 
 #: --preset family -> {dataset: pipeline preset}.
@@ -364,7 +365,7 @@ def ensure_rollouts(ctx: Context, ds: str, variants: Sequence[str] = ("full",), 
             eps = build.limit_episodes(store, store.episode_ids(split), cfg.max_test_episodes)
             if len(eps) == 0:
                 raise ValueError(f"the store {store_path} has no {split!r} episodes to roll out.")
-            env = build.StoreEnv.for_store(store, cfg)
+            env = datasets.store_env(store, cfg)
             order = [m for m in MODALITIES if m in missing]
             raw = rollout.causal_rollout(store, eps, frozen_policy, encode, enc_params, order, cfg.rollout_batch,
                                          ctx.progress, env=env)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from brainvla_jax.data.episodes import EpisodeStore
-from brainvla_jax.stages.build import StoreEnv, build_store
+from brainvla_jax import datasets
 from brainvla_jax.stages.policy import load_trained_policy
 
 
@@ -32,19 +32,13 @@ def _encoder_state(cfg, store: EpisodeStore, out_dim: int, lr: float, seed: int 
 
 def train_encoder(cfg, store=None, out=None, policy_dir=None, objective="both", data=None, steps=None,
                   resume=False, progress=True, fraction: float = 1.0, force: bool = False):
-    """`brainvla train-encoder`. objective: align | action | both (stage C) or poyo (the baseline)."""
+    """`brainvla train-encoder` (stage C). objective: align | action | both. (The CLI's ``--objective poyo``
+    is the POYO baseline: ``stages.baselines.train_poyo``.)"""
+    if objective not in ("align", "action", "both"):
+        raise ValueError(f"objective {objective!r}: expected align, action or both (the POYO baseline is "
+                         "stages.baselines.train_poyo)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if objective == "poyo":  # the POYO baseline: the baselines stage (imported here: it sits above this one)
-        from brainvla_jax.stages.baselines import run_baselines
-
-        if store is None:
-            if data is None:
-                raise ValueError("train-encoder --objective poyo needs --store (an episode store) or --data (a "
-                                 "FALCON folder; the store is then built into the output folder)")
-            store = build_store(data, cfg.dataset, out / "episodes.h5", progress=progress)
-        rows = run_baselines(cfg, store, out, which=["poyo"], progress=progress)
-        return rows[0]
     if store is None:
         raise ValueError("train-encoder needs --store (an episode store from `brainvla build`)")
     if objective in ("action", "both") and policy_dir is None:
@@ -93,7 +87,7 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     lang = jnp.asarray(policy.language_targets(list(instr.instructions(store.dataset))))
     state, ecfg = _encoder_state(cfg, store, out_dim, cfg.stage_c_lr)
     sampler = StoreSampler(store, "train", cfg.stage_c_batch, seed=1, fraction=fraction)
-    frames = FrameRenderer(StoreEnv.for_store(store, cfg), crop=True)
+    frames = FrameRenderer(datasets.store_env(store, cfg), crop=True)
     ck = Checkpointer(out / "ckpt", keep=3)
     start, restored = 0, None
     if run.resume:

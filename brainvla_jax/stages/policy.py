@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from brainvla_jax.data.episodes import EpisodeStore
-from brainvla_jax.stages.build import StoreEnv
+from brainvla_jax import datasets
 
 
 def _vla_config(cfg, store: EpisodeStore):
     from vla_bridge.config import get_config
 
-    A = 7 if store.dataset == "h1" else 2
+    A = datasets.get_dataset(store.dataset).action_dim
     return get_config(cfg.vla, action_dim=A, proprio_dim=A, image_size=cfg.obs_size)
 
 
@@ -27,7 +27,7 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
     from brainvla_jax.data.samples import FrameRenderer, StoreSampler
 
     sampler = StoreSampler(store, split, batch_size, seed=seed, fraction=fraction)
-    frames = FrameRenderer(StoreEnv.for_store(store, cfg), crop=crop)
+    frames = FrameRenderer(datasets.store_env(store, cfg), crop=crop)
     strings = instr.instructions(store.dataset)
 
     names = ("pose", "chunk", "instruction_id", "qpos", "mocap_pos")

@@ -12,13 +12,14 @@ import numpy as np
 from brainvla_jax import outputs
 from brainvla_jax.data.episodes import EpisodeStore
 from brainvla_jax.report import plot_report, save_videos
-from brainvla_jax.stages.build import StoreEnv, limit_episodes, rollout_meas
+from brainvla_jax import datasets, envs
+from brainvla_jax.stages.build import limit_episodes
 from brainvla_jax.stages.encoder import load_encoder
 from brainvla_jax.stages.policy import load_trained_policy
 
 
 def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, enc_params=None,
-                   modalities=("full",), batch_size: int = 64, progress: bool = True, env: StoreEnv | None = None):
+                   modalities=("full",), batch_size: int = 64, progress: bool = True, env: envs.Env | None = None):
     """Roll out ``policy`` (host-called, e.g. TorchVLAPolicy) on episodes ``eps`` for each modality variant.
 
     All variants of all episodes run in the same batched passes (episodes are replicated per variant and the
@@ -28,7 +29,7 @@ def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, en
     from brainvla_jax import rollout
     from brainvla_jax.policy import get_modality
 
-    env = env or StoreEnv.for_store(store)
+    env = env or datasets.store_env(store)
     episodes = [store.episode(int(k)) for k in eps]
     spikes = {s: store.session_spikes(s) for s in {e["session"] for e in episodes}}
     mods = [get_modality(m) for m in modalities]
@@ -65,7 +66,7 @@ def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, en
     for v, m in enumerate(mods):
         sel = np.array([i for i, (vv, _) in enumerate(items) if vv == v])
         res[m.name] = (episodes, {"action": merged["action"][sel], "bad": merged["bad"][sel],
-                                  "meas": rollout_meas(store.dataset, {k: x[sel] for k, x in merged["meas"].items()})})
+                                  "meas": datasets.get_dataset(store.dataset).store_meas({k: x[sel] for k, x in merged["meas"].items()})})
     return res
 
 
@@ -117,7 +118,7 @@ def rollout_report(cfg, store_path, policy_dir, encoder_dir, out, split="test", 
         mods = [m for m in mods if m == "full"] or ["full"]  # oracle: language-conditioned, no neural slot
     eps = limit_episodes(store, store.episode_ids(split), cfg.max_test_episodes)
     t0 = time.time()
-    env = StoreEnv.for_store(store, cfg)
+    env = datasets.store_env(store, cfg)
     results = causal_rollout(store, eps, policy, encode, enc_params, mods, cfg.rollout_batch, progress, env=env)
     elapsed = time.time() - t0
     label = method or ("BrainVLA" if encoder_dir is not None else "Oracle (language)")
