@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import hashlib
 import os
-import sys
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from brainvla_jax.train.run import restore_newest
 from brainvla_jax.train.state import TrainState
 
 
@@ -132,19 +132,7 @@ class Checkpointer:
                       ) -> tuple[TrainState, dict[str, Any], int] | None:
         """The newest checkpoint that restores and validates (tree, finite values, checksum, ``run_id`` when
         given), as ``(state, meta, step)``; None if there is none. Skipped checkpoints are reported (stderr)."""
-        report = report or (lambda m: print(m, file=sys.stderr, flush=True))
-        for step in sorted(self.all_steps(), reverse=True):
-            try:
-                state, meta = self.restore(like, step)
-            except Exception as e:  # orbax / tensorstore raise many types for a damaged checkpoint
-                msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
-                report(f"resume: skipping checkpoint {step} in {self.directory}: {type(e).__name__}: {msg}")
-                continue
-            if run_id is not None and meta.get("run_id") not in (None, run_id):
-                report(f"resume: skipping checkpoint {step} in {self.directory}: it belongs to another run")
-                continue
-            return state, meta, step
-        return None
+        return restore_newest(OrbaxCheckpoints(self), like, run_id, report, where=f" in {self.directory}")
 
     def close(self) -> None:
         self._mgr.close()
@@ -154,3 +142,20 @@ class Checkpointer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class OrbaxCheckpoints:
+    """The loop's :class:`brainvla_jax.train.run.Checkpoints` hooks over a :class:`Checkpointer` (orbax's
+    ``CheckpointManager`` keeps the last ``keep`` itself: no ``delete`` hook)."""
+
+    def __init__(self, ck: Checkpointer):
+        self.ck = ck
+
+    def steps(self) -> list[int]:
+        return self.ck.all_steps()
+
+    def save(self, step: int, state: TrainState, meta: dict) -> None:
+        self.ck.save(step, state, meta)
+
+    def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict[str, Any]]:
+        return self.ck.restore(like, step)
