@@ -4,11 +4,14 @@ Stage B (paper "VLA Adaptation Details"): peft LoRA r 32, α 16, dropout 0 on ev
 patch-embed convs; trainable = LoRA + action head + proprio projector (``lora=False``: frozen backbone + heads);
 AdamW lr 5e-4 constant (torch defaults otherwise, as OFT), batch 8, L1 on normalised action chunks, bf16
 autocast on CUDA, OFT's image augmentation (random 90 % crop + brightness/contrast/saturation/hue).
-Checkpoints every ``save_every`` steps in the OFT layout (``checkpoint-{step:06d}/``) plus ``trainer_state.pt``
-(optimizer, step, RNG) and ``checksums.json`` (sha256 of every file + the run id), written under a temporary name
-and renamed; the output directory records the run fingerprint (``brainvla_jax.train.rundir``): another run's
-directory is refused, and ``resume=True`` continues from the newest checkpoint of this run whose checksums
-match and whose weights load and are finite (skipped ones are reported); CSV log ``log.csv``; tqdm bar.
+Training runs through the one loop (:func:`brainvla_jax.train.run.run_loop`, which owns resume, logs, early
+stopping and which checkpoints exist) with a host-side step (the torch optimizer step) and the OFT checkpoint
+hooks :class:`OFTCheckpoints`: every ``save_every`` steps ``checkpoint-{step:06d}/`` in the OFT layout plus
+``trainer_state.pt`` (optimizer, step, RNG), ``loop_state.json`` (early-stopping state) and ``checksums.json``
+(sha256 of every file + the run id), written under a temporary name and renamed; the output directory records
+the run fingerprint (``brainvla_jax.train.rundir``): another run's directory is refused, and ``resume=True``
+continues from the newest checkpoint of this run whose checksums match and whose weights load and are finite
+(skipped ones are reported); CSV logs ``log.csv`` and ``eval.csv``; tqdm bar.
 
 Batches come from ``batch_fn(step) -> dict``:
     images        uint8 [B, H, W, 3]   torch, numpy or JAX (DLPack)  — full frames when ``image_crop="random"``
@@ -26,7 +29,6 @@ before JAX initialises, or JAX takes 75 % of the memory the 7B policy needs.
 
 from __future__ import annotations
 
-import csv
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -44,6 +46,7 @@ from vla_bridge.prismatic import preprocess_images
 from vla_bridge.tokenizer import PromptTokenizer
 
 TRAINER_STATE = "trainer_state.pt"
+LOOP_STATE = "loop_state.json"
 CHECKSUMS = "checksums.json"
 #: Batch entries read by the torch policy in stage C; the encoder / alignment functions get the rest.
 TORCH_KEYS = ("images", "proprio", "actions", "proprio_norm", "actions_norm", "instructions")
@@ -213,18 +216,143 @@ def stage_b_loss(model: OFTPolicyModel, tokenizer: PromptTokenizer, images: torc
     return F.l1_loss(pred.float(), actions_norm)
 
 
+class _Trainer:
+    """The mutable torch state stage B's step carries through the loop: model, optimizer, augmentation RNG and
+    the last step's loss."""
+
+    def __init__(self, model: OFTPolicyModel, cfg: StageBConfig):
+        self.model, self.cfg = model, cfg
+        self.new_optimizer()
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.loss = float("nan")
+
+    def new_optimizer(self):
+        params = [p for _, p in self.model.named_parameters() if p.requires_grad]
+        self.opt = torch.optim.AdamW(params, lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
+
+
+class OFTCheckpoints:
+    """The loop's checkpoint hooks (:class:`brainvla_jax.train.run.Checkpoints`) for stage B: ``checkpoint-{step:06d}/``
+    in the OpenVLA-OFT layout + ``trainer_state.pt`` (optimizer, step, RNG) + ``loop_state.json`` (the loop's
+    early-stopping state) + ``checksums.json`` (sha256 of every file + the run id), written under a temporary
+    name and renamed. A checkpoint without ``loop_state.json`` (written before the one loop) restores with a
+    fresh early-stopping state."""
+
+    def __init__(self, out: Path, run_id: str, tokenizer, save_kw: dict):
+        self.out, self.run_id, self.tokenizer, self.save_kw = out, run_id, tokenizer, save_kw
+        self.last: Path | None = None
+
+    def path(self, step: int) -> Path:
+        return self.out / f"checkpoint-{step:06d}"
+
+    def label(self, step: int) -> str:
+        return self.path(step).name
+
+    def steps(self) -> list[int]:
+        return sorted(_checkpoints(self.out))
+
+    def save(self, step: int, tr: _Trainer, meta: dict) -> None:
+        import json
+        import shutil
+
+        from brainvla_jax import outputs
+
+        ck, dev = self.path(step), next(tr.model.parameters()).device
+        with outputs.atomic_write(ck, "checkpoint") as tmp:  # complete (with checksums) before it has its name
+            save_policy(tmp, tr.model, self.tokenizer, step=step, **self.save_kw)
+            st = {"step": step, "optimizer": tr.opt.state_dict(), "rng_aug": tr.gen.get_state(),
+                  "rng_torch": torch.get_rng_state()}
+            if dev.type == "cuda":
+                st["rng_cuda"] = torch.cuda.get_rng_state(dev)
+            torch.save(st, tmp / TRAINER_STATE)
+            (tmp / LOOP_STATE).write_text(json.dumps(meta, indent=1))
+            (tmp / CHECKSUMS).write_text(json.dumps({"run_id": self.run_id, "files": _file_hashes(tmp)}, indent=1))
+            if ck.is_dir() and not ck.is_symlink():
+                shutil.rmtree(ck)  # an earlier save of this same step of this run
+        self.last = ck
+
+    def delete(self, step: int) -> None:
+        import shutil
+
+        shutil.rmtree(self.path(step))
+
+    def restore(self, step: int, tr: _Trainer) -> tuple[_Trainer, dict]:
+        import json
+
+        from brainvla_jax.train.run import Rejected
+
+        ck, model = self.path(step), tr.model
+        why = _check_checkpoint(ck, self.run_id)
+        if why is not None:
+            raise Rejected(why)
+        dev = next(model.parameters()).device
+        if tr.cfg.full_backbone:  # the whole backbone trained: load it, then an optimizer over its new Parameters
+            from vla_bridge.checkpoint import load_backbone_weights_
+
+            load_backbone_weights_(model.vla, ck, device=dev)
+            model.backbone.rebuild_rotary_(dev)
+            prepare_for_stage_b(model, lora=tr.cfg.lora, full_backbone=True)
+            tr.new_optimizer()
+        _load_trainables_(model, ck)
+        st = torch.load(ck / TRAINER_STATE, map_location="cpu", weights_only=True)
+        if not _finite_trainables(model):
+            raise Rejected("non-finite weights")
+        tr.opt.load_state_dict(st["optimizer"])
+        tr.gen.set_state(st["rng_aug"])
+        torch.set_rng_state(st["rng_torch"])
+        if dev.type == "cuda" and "rng_cuda" in st:
+            torch.cuda.set_rng_state(st["rng_cuda"], dev)
+        meta = json.loads((ck / LOOP_STATE).read_text()) if (ck / LOOP_STATE).is_file() else {}
+        return tr, {**meta, "run_id": self.run_id}
+
+
+def _stage_b_step(tokenizer, act_norm, prop_norm, history: list):
+    """The loop's step for stage B: one AdamW step of the torch policy on ``batch`` (host-side)."""
+
+    def step(tr: _Trainer, batch, s: int):
+        cfg, model = tr.cfg, tr.model
+        dev = next(model.parameters()).device
+        images, pn, an, instr = _batch_tensors(batch, act_norm, prop_norm, dev, model.cfg)
+        loss = stage_b_loss(model, tokenizer, images, pn, an, instr, crop=cfg.image_crop, augment=cfg.augment,
+                            generator=tr.gen, autocast=cfg.bf16, loss=cfg.loss)
+        if not math.isfinite(loss.item()):
+            raise FloatingPointError(f"stage B loss is {loss.item()} at step {s}; check the batch (NaN in "
+                                     "actions/proprio?) or lower the learning rate.")
+        tr.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        tr.opt.step()
+        tr.loss = float(loss.item())
+        history.append((s + 1, tr.loss))
+        return tr, {"loss": tr.loss, "batch": images.shape[0]}
+
+    return step
+
+
+def _log_row(cfg: StageBConfig):
+    """log.csv's row (step, loss, lr, seconds since the last row, samples/s) from the loop's row."""
+    t_last = [time.time()]
+
+    def row(r: dict) -> dict:
+        dt, t_last[0] = time.time() - t_last[0], time.time()
+        return {"step": r["step"], "loss": f"{r['loss']:.6f}", "lr": cfg.lr, "seconds": f"{dt:.3f}",
+                "samples_per_s": f"{cfg.log_every * r['batch'] / max(dt, 1e-9):.2f}"}
+
+    return row
+
+
 def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: Callable[[int], Mapping],
                   stats: Mapping, out_dir: str | Path, cfg: StageBConfig = StageBConfig(), *,
                   resume: bool = False, base_dir: str | Path | None = None, progress: bool = True,
                   dataset_key: str | None = None, eval_fn: Callable[[OFTPolicyModel], Mapping] | None = None,
                   patience: int | None = None, inputs: Mapping | None = None, force: bool = False) -> dict:
-    """Run stage B; returns {"step", "loss" (last logged), "history": [(step, loss)], "checkpoint": path,
-    "best_checkpoint", "best_step", "evals"}.
+    """Run stage B through the one loop (:func:`brainvla_jax.train.run.run_loop`); returns {"step", "loss" (last
+    step), "history": [(step, loss)] of this call, "checkpoint": path, "best_checkpoint", "best_step", "evals"}.
 
     eval_fn (ours): called on every checkpoint step with the model (in eval mode, no grad) and returns metrics,
     ``"val_loss"`` (lower is better) among them; rows go to ``eval.csv``. The checkpoint with the lowest
     val_loss is ``best_checkpoint``; with ``patience`` training stops after that many evaluations without
-    improvement (early stopping on validation, as the paper does for its baselines).
+    improvement (early stopping on validation, as the paper does for its baselines). A resume restores the
+    early-stopping state (best, patience count) and trims log.csv and eval.csv to the resumed step.
 
     model: a policy on its training device (backbone typically bf16 on GPU; trainable parts are kept float32 —
     peft casts LoRA weights to float32, ours for the heads); stats: dataset statistics (dict as in
@@ -234,39 +362,16 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
     inputs: what else identifies the run (the caller's preset, the store's identity...), added to the run
     fingerprint; force: discard the outputs of another (or this) run in ``out_dir`` instead of refusing.
     """
-    from tqdm.auto import tqdm
-
-    from brainvla_jax import outputs
     from brainvla_jax.train import rundir
+    from brainvla_jax.train.run import LoopConfig, run_loop
 
     out = Path(out_dir)
+    base = None if base_dir is None else str(Path(base_dir).resolve())
     fp = rundir.fingerprint("stage_b", stage_b={k: v for k, v in asdict(cfg).items() if k not in ("steps", "save_every", "log_every")},
-                            model=model.cfg, base_dir=None if base_dir is None else str(Path(base_dir).resolve()),
-                            stats=rundir.digest(stats), dataset_key=dataset_key, inputs=dict(inputs or {}))
+                            model=model.cfg, base_dir=base, stats=rundir.digest(stats), dataset_key=dataset_key,
+                            inputs=dict(inputs or {}))
     run = rundir.prepare_run_dir(out, fp, resume=resume, force=force, budget={"steps": cfg.steps},
-                                 artifacts=("checkpoint-*", "log.csv", "final"))
-    dev = next(model.parameters()).device
-    cks = _checkpoints(out) if run.resume else {}
-    order = sorted(cks, reverse=True)  # newest first
-    if cfg.full_backbone and order:
-        # the whole backbone trained: restore it (from the newest checkpoint that verifies) before the optimizer
-        # takes its Parameters; only that checkpoint may then restore the rest
-        from vla_bridge.checkpoint import load_backbone_weights_
-
-        kept = []
-        for s_ in order:
-            why = _check_checkpoint(cks[s_], run.run_id)
-            if why is None:
-                try:
-                    load_backbone_weights_(model.vla, cks[s_], device=dev)
-                    model.backbone.rebuild_rotary_(dev)
-                except Exception as e:  # a damaged file: any loader error means "not this one"
-                    why = f"{type(e).__name__}: {str(e).strip()[:120]}"
-            if why is None:
-                kept = [s_]
-                break
-            run.report(f"resume: skipping {cks[s_].name}: {why}")
-        order = kept
+                                 artifacts=("checkpoint-*", "log.csv", "eval.csv", "final"))
     prepare_for_stage_b(model, lora=cfg.lora, full_backbone=cfg.full_backbone)
     for mod in (model.action_head, model.proprio_projector):
         if mod is not None:
@@ -275,131 +380,42 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
     full_stats = stats if "action" not in stats else {cfg.dataset_name: dict(stats)}
     act_norm = BoundsQ99(entry["action"], "action")
     prop_norm = BoundsQ99(entry["proprio"], "proprio") if model.cfg.use_proprio else None
-    params = [p for _, p in model.named_parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    tr = _Trainer(model, cfg)
     torch.manual_seed(cfg.seed)
-    step = 0
-    for s_ in order:  # the newest checkpoint of this run that verifies and loads
-        last = cks[s_]
-        why = _check_checkpoint(last, run.run_id)
-        if why is None:
-            try:
-                _load_trainables_(model, last)
-                st = torch.load(last / TRAINER_STATE, map_location="cpu", weights_only=True)
-                why = None if _finite_trainables(model) else "non-finite weights"
-            except Exception as e:  # a damaged file: any loader error means "not this one"
-                why = f"{type(e).__name__}: {str(e).strip()[:120]}"
-        if why is not None:
-            run.report(f"resume: skipping {last.name}: {why}")
-            continue
-        opt.load_state_dict(st["optimizer"])
-        step = int(st["step"])
-        gen.set_state(st["rng_aug"])
-        torch.set_rng_state(st["rng_torch"])
-        if dev.type == "cuda" and "rng_cuda" in st:
-            torch.cuda.set_rng_state(st["rng_cuda"], dev)
-        break
-    if cks and step == 0:
-        raise ValueError(f"--resume: none of the {len(cks)} checkpoints in {out} verifies (see above); pass --force "
-                         "to discard them and start over.")
     root = cfg.checkpoint_root
     if root == "auto":
         root = "none" if base_dir is not None else "unmerged"
-    log_path = out / "log.csv"
-    header = ["step", "loss", "lr", "seconds", "samples_per_s"]
-    # drop rows logged after the checkpoint we resume from (atomically; a row cut short by a kill is dropped)
-    if not (step > 0 and rundir.truncate_csv(log_path, step)):
-        outputs.write_text(log_path, ",".join(header) + "\n", "training log", lock=False)
-    logf = open(log_path, "a", newline="")
-    writer = csv.writer(logf)
-    history, last_ck, loss_v = [], None, float("nan")
+    ckpts = OFTCheckpoints(out, run.run_id, tokenizer, dict(stats=full_stats, root=root, extra_meta={
+        "base_dir": base, "stage_b": asdict(cfg)}))
+    evaluate = None
+    if eval_fn is not None:
+        def evaluate(t: _Trainer) -> dict:
+            t.model.eval()
+            with torch.no_grad():
+                m = dict(eval_fn(t.model))
+            t.model.train()
+            if "val_loss" not in m:
+                raise ValueError(f"eval_fn must return a dict with 'val_loss'; got keys {sorted(m)}.")
+            return {"train_loss": t.loss, **{k: float(v) for k, v in m.items()}}
+
+    loop = LoopConfig(total_steps=cfg.steps, ckpt_every=cfg.save_every, eval_every=cfg.save_every if evaluate else 0,
+                      eval_at_end=True, patience=patience if evaluate else None, log_path=str(out / "log.csv"),
+                      ckpt_dir=str(out), resume=run.resume, keep=None, log_every=cfg.log_every, monitor="val_loss",
+                      progress=progress, desc=f"stage B ({trainable_parameter_count(model) / 1e6:.2f}M trainable)")
+    history: list = []
     model.train()
-    n_train = trainable_parameter_count(model)
-    bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc=f"stage B ({n_train / 1e6:.2f}M trainable)")
-    t_last = time.time()
-
-    def save(s: int) -> Path:
-        import json
-        import shutil
-
-        ck = out / f"checkpoint-{s:06d}"
-        with outputs.atomic_write(ck, "checkpoint") as tmp:  # complete (with checksums) before it has its name
-            save_policy(tmp, model, tokenizer, step=s, stats=full_stats, root=root,
-                        extra_meta={"base_dir": None if base_dir is None else str(Path(base_dir).resolve()),
-                                    "stage_b": asdict(cfg)})
-            st = {"step": s, "optimizer": opt.state_dict(), "rng_aug": gen.get_state(),
-                  "rng_torch": torch.get_rng_state()}
-            if dev.type == "cuda":
-                st["rng_cuda"] = torch.cuda.get_rng_state(dev)
-            torch.save(st, tmp / TRAINER_STATE)
-            (tmp / CHECKSUMS).write_text(json.dumps({"run_id": run.run_id, "files": _file_hashes(tmp)}, indent=1))
-            if ck.is_dir() and not ck.is_symlink():
-                shutil.rmtree(ck)  # an earlier save of this same step of this run
-        return ck
-
-    evals, best = [], {"val_loss": None, "step": None, "checkpoint": None, "bad": 0}
-    eval_path = out / "eval.csv"
-    if step == 0 and eval_path.exists():
-        eval_path.unlink()
-
-    def evaluate(s: int, ck: Path) -> bool:
-        """Run eval_fn, log it, track the best checkpoint; True = stop early."""
-        model.eval()
-        with torch.no_grad():
-            m = dict(eval_fn(model))
-        model.train()
-        if "val_loss" not in m:
-            raise ValueError(f"eval_fn must return a dict with 'val_loss'; got keys {sorted(m)}.")
-        row = {"step": s, "train_loss": loss_v, **{k: float(v) for k, v in m.items()}}
-        evals.append(row)
-        with open(eval_path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if f.tell() == 0:
-                w.writeheader()
-            w.writerow(row)
-        v = row["val_loss"]
-        if best["val_loss"] is None or v < best["val_loss"]:
-            best.update(val_loss=v, step=s, checkpoint=ck, bad=0)
-        else:
-            best["bad"] += 1
-        return patience is not None and best["bad"] >= patience
-
-    try:
-        while step < cfg.steps:
-            batch = batch_fn(step)
-            images, pn, an, instr = _batch_tensors(batch, act_norm, prop_norm, dev, model.cfg)
-            loss = stage_b_loss(model, tokenizer, images, pn, an, instr, crop=cfg.image_crop, augment=cfg.augment,
-                                generator=gen, autocast=cfg.bf16, loss=cfg.loss)
-            if not math.isfinite(loss.item()):
-                raise FloatingPointError(f"stage B loss is {loss.item()} at step {step}; check the batch (NaN in "
-                                         "actions/proprio?) or lower the learning rate.")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            loss_v = float(loss.item())
-            history.append((step, loss_v))
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss_v:.4f}")
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                dt = time.time() - t_last
-                t_last = time.time()
-                writer.writerow([step, f"{loss_v:.6f}", cfg.lr, f"{dt:.3f}",
-                                 f"{cfg.log_every * images.shape[0] / max(dt, 1e-9):.2f}"])
-                logf.flush()
-            if step % cfg.save_every == 0 or step == cfg.steps:
-                last_ck = save(step)
-                if eval_fn is not None and evaluate(step, last_ck):
-                    if progress:
-                        print(f"stage B: early stop at step {step} (best val_loss {best['val_loss']:.4f} at step "
-                              f"{best['step']})")
-                    break
-    finally:
-        bar.close()
-        logf.close()
-    return {"step": step, "loss": loss_v, "history": history, "checkpoint": last_ck,
-            "best_checkpoint": best["checkpoint"] or last_ck, "best_step": best["step"], "evals": evals}
+    tr, hist = run_loop(tr, _stage_b_step(tokenizer, act_norm, prop_norm, history), batch_fn, loop,
+                        eval_fn=evaluate, ckpts=ckpts, run_id=run.run_id, strict_resume=True,
+                        eval_log_path=out / "eval.csv", eval_prefix="",
+                        log_header=["step", "loss", "lr", "seconds", "samples_per_s"], log_row=_log_row(cfg),
+                        report=run.report, where="")
+    step = history[-1][0] if history else hist.start_step
+    if hist.stopped_early and history and progress:
+        print(f"stage B: early stop at step {step} (best val_loss {hist.best_value:.4f} at step {hist.best_step})")
+    last = ckpts.last or (ckpts.path(max(ckpts.steps())) if ckpts.steps() else None)
+    best = ckpts.path(hist.best_step) if hist.best_step is not None else last
+    return {"step": step, "loss": tr.loss, "history": history, "checkpoint": last, "best_checkpoint": best,
+            "best_step": hist.best_step, "evals": hist.evals}
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -116,11 +116,16 @@ class History:
         return [r[name] for r in self.rows if r.get(name) is not None]
 
 
+class Rejected(ValueError):
+    """A checkpoint hook's reason not to resume from a checkpoint (reported as it is, without a type name)."""
+
+
 @runtime_checkable
 class Checkpoints(Protocol):
     """Save/restore hooks of one trainer's state. ``restore`` raises on a checkpoint that must not be resumed
     from (damaged, of another run, wrong tree); the loop then tries the next older one. A ``delete(step)`` method,
-    if present, lets the loop prune to ``cfg.keep`` (orbax's CheckpointManager prunes itself: no delete)."""
+    if present, lets the loop prune to ``cfg.keep`` (orbax's CheckpointManager prunes itself: no delete); a
+    ``label(step)`` method names a checkpoint in messages (default ``checkpoint <step>``)."""
 
     def steps(self) -> list[int]: ...
 
@@ -138,15 +143,19 @@ def restore_newest(ckpts: Checkpoints, like, run_id: str | None = None, report=N
     """The newest checkpoint that restores and (with ``run_id``) belongs to this run, as ``(state, meta,
     step)``; None if there is none. Every newer one it had to skip is reported with the reason."""
     report = report or _stderr
+    label = getattr(ckpts, "label", lambda s: f"checkpoint {s}")
     for step in sorted(ckpts.steps(), reverse=True):
         try:
             state, meta = ckpts.restore(step, like)
+        except Rejected as e:
+            report(f"resume: skipping {label(step)}{where}: {e}")
+            continue
         except Exception as e:  # orbax / tensorstore / torch raise many types for a damaged checkpoint
             msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
-            report(f"resume: skipping checkpoint {step}{where}: {type(e).__name__}: {msg}")
+            report(f"resume: skipping {label(step)}{where}: {type(e).__name__}: {msg}")
             continue
         if run_id is not None and meta.get("run_id") not in (None, run_id):
-            report(f"resume: skipping checkpoint {step}{where}: it belongs to another run")
+            report(f"resume: skipping {label(step)}{where}: it belongs to another run")
             continue
         return state, meta, step
     return None
@@ -267,7 +276,7 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
              snapshot: Callable[[Any], Any] | None = None, strict_resume: bool = False,
              eval_log_path: str | os.PathLike | None = None, eval_prefix: str = "val_",
              log_header: list[str] | None = None, log_row: Callable[[dict], dict] | None = None,
-             report=None) -> tuple[Any, History]:
+             report=None, where: str | None = None) -> tuple[Any, History]:
     """Run ``step_fn`` from the start (or the newest checkpoint of this run) to ``cfg.total_steps``.
 
     Args:
@@ -287,16 +296,18 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
       strict_resume: raise when checkpoints exist but none restores (instead of starting over).
       eval_log_path: a CSV of the evaluation rows of its own (then they are not merged into ``cfg.log_path``).
       log_header, log_row: a fixed header and row mapping for ``cfg.log_path`` (see :class:`CsvLog`).
+      report, where: how skipped checkpoints are reported (default stderr, `` in <ckpt_dir>``).
     Returns:
       ``(final_state, History)``.
     """
     if eval_fn is None and cfg.patience is not None:
         raise ValueError("patience (early stopping) needs an eval_fn.")
     report = report or _stderr
+    where = (f" in {cfg.ckpt_dir}" if cfg.ckpt_dir else "") if where is None else where
     meta = fresh_loop_state()
     state, start, resumed = init_state, int(start_step), False
     if cfg.resume and ckpts is not None:
-        found = restore_newest(ckpts, init_state, run_id, report, where=f" in {cfg.ckpt_dir}" if cfg.ckpt_dir else "")
+        found = restore_newest(ckpts, init_state, run_id, report, where=where)
         if found is not None:
             state, saved, start = found
             meta.update({k: saved[k] for k in LOOP_STATE if k in saved})
