@@ -11,13 +11,14 @@ Inputs are z-scored per session with that session's own statistics (unlabelled, 
 one global scale, so the MSE keeps the relative weighting of the raw velocities (which is what the
 variance-weighted R² rewards). AdamW (optax), at most ``max_epochs`` epochs, early stopping after ``patience``
 non-improving validation evaluations (one per epoch); the parameters of the best evaluation are returned.
+Training runs through the one loop (:func:`brainvla_jax.train.loop.fit`: resume, CSV log, early stopping, best
+checkpoint).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from typing import Any, Sequence
 
 import flax.struct
@@ -29,6 +30,8 @@ from flax import nnx
 
 from brainvla_jax.baselines.binned import check_sessions
 from brainvla_jax.baselines.wiener import zscore_stats
+from brainvla_jax.train.loop import LoopConfig, fit, make_train_step
+from brainvla_jax.train.state import TrainState
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,17 +126,36 @@ def _windows(Z, rows, W):
     return Z[rows[:, None] + jnp.arange(1 - W, 1)[None, :]]
 
 
+def _epoch_batches(rows: np.ndarray, B: int, seed: int):
+    """``batch_fn(step) -> {"rows": int32 [B]}``: consecutive slices of random permutations of ``rows`` (a new one
+    when the current one has fewer than B left), the permutations drawn in order from one seeded RNG — a pure
+    function of (seed, step), as the loop's resume needs."""
+    per_perm = rows.size // B
+    rng, perms = np.random.default_rng(seed), []
+
+    def batch_fn(step: int) -> dict:
+        j, k = divmod(int(step), per_perm)
+        while len(perms) <= j:
+            perms.append(rng.permutation(rows))
+        return {"rows": perms[j][k * B:(k + 1) * B]}
+
+    return batch_fn
+
+
 def train_lstm(train: Sequence[tuple], val: Sequence[tuple], cfg: LSTMConfig = LSTMConfig(), seed: int = 0,
-               progress: bool = True) -> tuple[LSTMState, dict]:
-    """Train the LSTM decoder.
+               progress: bool = True, *, log_path: str | None = None, ckpt_dir: str | None = None,
+               resume: bool = False) -> tuple[LSTMState, dict]:
+    """Train the LSTM decoder with the one training loop (:func:`brainvla_jax.train.loop.fit`).
 
     Args:
       train, val: lists of (counts [T, N], velocity [T, D], mask [T]) per session.
-      cfg: :class:`LSTMConfig`. seed: init and shuffling seed. progress: print one line per epoch.
+      cfg: :class:`LSTMConfig`. seed: init and shuffling seed. progress: a progress bar.
+      log_path, ckpt_dir, resume: the loop's run-directory contract (CSV log; orbax checkpoints, one per epoch,
+        with the best under ``ckpt_dir/best``; continue from the newest one).
 
     Returns:
       (state, history) with history = {"train_loss": [per epoch], "val_loss": [per evaluation],
-      "best_epoch", "stopped_early", "epochs"}; losses are MSE in scaled target units.
+      "best_epoch", "stopped_early", "epochs", "loop": the loop's History}; losses are MSE in scaled target units.
     """
     if not train or not val:
         raise ValueError("train and val must each hold at least one (counts, velocity, mask) session.")
@@ -148,31 +170,20 @@ def train_lstm(train: Sequence[tuple], val: Sequence[tuple], cfg: LSTMConfig = L
     yv = Ytr[rtr]
     y_mean = yv.mean(0)
     y_scale = np.float32(max(math.sqrt(float(yv.var(0).mean())), 1e-8))
-    Ytr_n = (Ytr - y_mean) / y_scale
-    Yva_n = (Yva - y_mean) / y_scale
+    Ztr_d, Ytr_d = jax.device_put(Ztr), jax.device_put((Ytr - y_mean) / y_scale)
+    Zva_d, Yva_d = jax.device_put(Zva), jax.device_put((Yva - y_mean) / y_scale)
 
     model = LSTMDecoder(Ztr.shape[1], Ytr.shape[1], cfg.hidden, cfg.layers, nnx.Rngs(seed))
-    graphdef, params = nnx.split(model)
     tx = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adamw(cfg.lr, weight_decay=cfg.weight_decay))
-    opt_state = tx.init(params)
+    state = TrainState.create(model, tx, seed)
 
-    def loss_fn(p, Z, Y, rows, weight):
-        pred = nnx.merge(graphdef, p)(_windows(Z, rows, W))
-        err = ((pred - Y[rows]) ** 2).mean(-1)
+    def mse(m, Z, Y, rows, weight):
+        err = ((m(_windows(Z, rows, W)) - Y[rows]) ** 2).mean(-1)
         return (err * weight).sum() / jnp.maximum(weight.sum(), 1.0)
 
-    def train_step(p, o, Z, Y, rows):
-        loss, g = jax.value_and_grad(loss_fn)(p, Z, Y, rows, jnp.ones(rows.shape[0]))
-        upd, o = tx.update(g, o, p)
-        return optax.apply_updates(p, upd), o, loss
-
-    def eval_chunk(p, Z, Y, rows, weight):
-        return loss_fn(p, Z, Y, rows, weight) * weight.sum()
-
-    step = jax.jit(train_step, donate_argnums=(0, 1))
-    evaluate = jax.jit(eval_chunk)
-    Ztr_d, Ytr_d = jax.device_put(Ztr), jax.device_put(Ytr_n)
-    Zva_d, Yva_d = jax.device_put(Zva), jax.device_put(Yva_n)
+    def loss_fn(m, batch, key):
+        del key
+        return mse(m, Ztr_d, Ytr_d, batch["rows"], jnp.ones(batch["rows"].shape[0])), {}
 
     B = min(cfg.batch_size, rtr.size)
     n_steps = cfg.steps_per_epoch or max(1, rtr.size // B)
@@ -180,39 +191,23 @@ def train_lstm(train: Sequence[tuple], val: Sequence[tuple], cfg: LSTMConfig = L
     n_chunks = -(-rva.size // E)
     va_rows = np.resize(rva, n_chunks * E).reshape(n_chunks, E)
     va_w = (np.arange(n_chunks * E) < rva.size).astype(np.float32).reshape(n_chunks, E)
+    chunk_sse = jax.jit(lambda st, rows, w: mse(st.model(), Zva_d, Yva_d, rows, w) * w.sum())
 
-    def val_loss(p):
-        tot = sum(float(evaluate(p, Zva_d, Yva_d, va_rows[i], va_w[i])) for i in range(n_chunks))
-        return tot / rva.size
+    def eval_fn(st):
+        return {"loss": sum(float(chunk_sse(st, va_rows[i], va_w[i])) for i in range(n_chunks)) / rva.size}
 
-    rng = np.random.default_rng(seed)
-    hist = {"train_loss": [], "val_loss": [], "best_epoch": -1, "stopped_early": False, "epochs": 0}
-    best, best_params, bad = float("inf"), jax.tree.map(jnp.copy, params), 0
-    perm, pos = rng.permutation(rtr), 0
-    for epoch in range(cfg.max_epochs):
-        t0, losses = time.perf_counter(), []
-        for _ in range(n_steps):
-            if pos + B > perm.size:
-                perm, pos = rng.permutation(rtr), 0
-            params, opt_state, loss = step(params, opt_state, Ztr_d, Ytr_d, perm[pos:pos + B])
-            pos += B
-            losses.append(loss)
-        hist["train_loss"].append(float(np.mean(jax.device_get(losses))))
-        vl = val_loss(params)
-        hist["val_loss"].append(vl)
-        hist["epochs"] = epoch + 1
-        if vl < best - cfg.min_delta:
-            best, best_params, bad, hist["best_epoch"] = vl, jax.tree.map(jnp.copy, params), 0, epoch
-        else:
-            bad += 1
-        if progress:
-            print(f"[lstm] epoch {epoch + 1}/{cfg.max_epochs} train {hist['train_loss'][-1]:.4f} "
-                  f"val {vl:.4f} best {best:.4f} ({time.perf_counter() - t0:.1f}s)", flush=True)
-        if bad >= cfg.patience:
-            hist["stopped_early"] = True
-            break
-    state = LSTMState(params=best_params, y_mean=jnp.asarray(y_mean), y_scale=jnp.asarray(y_scale),
-                      graphdef=graphdef, cfg=cfg)
+    loop = LoopConfig(total_steps=cfg.max_epochs * n_steps, eval_every=n_steps, patience=cfg.patience,
+                      min_delta=cfg.min_delta, ckpt_every=n_steps if ckpt_dir else 0, log_path=log_path,
+                      ckpt_dir=ckpt_dir, resume=resume, progress=progress, desc="lstm")
+    final, h = fit(state, make_train_step(loss_fn), _epoch_batches(rtr, B, seed), loop, eval_fn=eval_fn)
+    steps = np.asarray([r["loss"] for r in h.rows], np.float32)
+    epochs = int(final.step) // n_steps
+    hist = {"train_loss": [float(np.mean(steps[e * n_steps:(e + 1) * n_steps])) for e in range(epochs)],
+            "val_loss": h.column("val_loss"), "stopped_early": h.stopped_early, "epochs": epochs,
+            "best_epoch": -1 if h.best_step is None else h.best_step // n_steps - 1, "loop": h}
+    best = h.best_state if h.best_state is not None else final
+    state = LSTMState(params=best.params, y_mean=jnp.asarray(y_mean), y_scale=jnp.asarray(y_scale),
+                      graphdef=best.graphdef, cfg=cfg)
     return state, hist
 
 
