@@ -17,6 +17,8 @@ import time
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # tests/host_trainer.py
+
 if __name__ == "__main__":  # child trainer: same platform setup as tests/conftest.py
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
@@ -336,3 +338,119 @@ def test_train_poyo_learns_velocity(tmp_path):
     assert len(mse) == 3 and mse[-1] < 0.5 * np.var(np.concatenate([v["target"] for v in val]))
     pred = model(val[0]["unit"], val[0]["time"], val[0]["type"], val[0]["mask"])
     assert pred.shape == (16, 1, 2)
+
+
+# ---------------------------------------------------------------------------------------------- the one loop
+
+ES_TABLE = {2: 2.0, 4: 3.0, 6: 2.5, 8: 2.6, 10: 1.0, 12: 0.5}  # best at 2; patience 3 -> stops at 8
+
+
+def _no_time(rows):
+    return [{k: v for k, v in r.items() if k != "time"} for r in rows]
+
+
+def test_host_numpy_step_trains_through_the_loop_without_jax(tmp_path):
+    """run.py loaded on its own (no brainvla_jax.train package, so no jax) trains a pure-numpy step."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = f"""
+import importlib.util, sys
+sys.path.insert(0, {os.path.join(root, "tests")!r})
+spec = importlib.util.spec_from_file_location("standalone_run", {os.path.join(root, "brainvla_jax", "train", "run.py")!r})
+run = importlib.util.module_from_spec(spec); sys.modules[spec.name] = run; spec.loader.exec_module(run)
+import host_trainer as ht
+state, hist = ht.train(run, {str(tmp_path)!r}, 40, keep=2)
+losses = hist.column("loss")
+assert len(losses) == 40 and losses[-1] < 0.02 * losses[0], losses
+assert abs(state["w"] - ht.W_TRUE).max() < 0.05
+import os
+kept = sorted(int(f[:-4]) for f in os.listdir({str(tmp_path / "ckpt")!r}) if f.endswith(".npz"))
+assert kept == sorted({{36, 40, hist.best_step}}) and hist.best_step % 2 == 0, (kept, hist.best_step)  # last 2 + best
+assert "jax" not in sys.modules and "torch" not in sys.modules, [m for m in sys.modules if m.startswith(("jax", "torch"))]
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={"PATH": "/usr/bin:/bin", "PYTHONPATH": root})
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-3000:]
+
+
+def test_host_loop_keeps_the_best_checkpoint_when_pruning(tmp_path):
+    from brainvla_jax.train import run
+    import host_trainer as ht
+
+    _, hist = ht.train(run, tmp_path, 12, table=ES_TABLE | {4: 1.5}, keep=1, ckpt_every=2)
+    assert hist.best_step == 12 and ht.NpzCheckpoints(tmp_path / "ckpt").steps() == [12]
+    _, hist = ht.train(run, tmp_path / "b", 12, table={**ES_TABLE, 10: 2.9, 12: 2.9}, keep=1, ckpt_every=2)
+    assert hist.best_step == 2 and ht.NpzCheckpoints(tmp_path / "b" / "ckpt").steps() == [2, 12]
+
+
+def test_host_run_interrupted_then_resumed_equals_straight(tmp_path):
+    """Stopped after 7 steps (checkpoint at 4, logs past it), resumed: the same final state, the same train and
+    eval logs (no duplicated or stale rows), and the same early stop at step 8 (patience count restored)."""
+    from brainvla_jax.train import run
+    import host_trainer as ht
+
+    kw = dict(table=ES_TABLE, patience=3)
+    ref, href = ht.train(run, tmp_path / "a", 12, **kw)
+    assert href.stopped_early and ref["step"] == 8 and href.best_step == 2
+    with pytest.raises(ht.Interrupted):
+        ht.train(run, tmp_path / "b", 12, stop_at=7, **kw)
+    assert [r["step"] for r in _read_csv(tmp_path / "b" / "eval.csv")] == ["2", "4", "6"]  # 6: past the checkpoint
+    assert ht.NpzCheckpoints(tmp_path / "b" / "ckpt").steps() == [2, 4]
+    got, hist = ht.train(run, tmp_path / "b", 12, resume=True, **kw)
+    assert hist.start_step == 4
+    assert hist.stopped_early and got["step"] == 8 and hist.best_step == 2 and hist.best_value == 2.0
+    np.testing.assert_array_equal(got["w"], ref["w"])
+    for name in ("log.csv", "eval.csv"):
+        assert _no_time(_read_csv(tmp_path / "b" / name)) == _no_time(_read_csv(tmp_path / "a" / name)), name
+    assert [r["step"] for r in _read_csv(tmp_path / "b" / "eval.csv")] == ["2", "4", "6", "8"]
+    # a stopped run stays stopped
+    again, h3 = ht.train(run, tmp_path / "b", 12, resume=True, **kw)
+    assert again["step"] == 8 and h3.stopped_early and len(h3.rows) == 8
+
+
+class _Tiny(nnx.Module):
+    def __init__(self):
+        self.w = nnx.Param(jnp.arange(6.0).reshape(3, 2) / 10)
+
+
+def _tiny_loss(model, batch, key):
+    return jnp.mean((batch["x"] @ model.w[...] - batch["y"]) ** 2), {}
+
+
+def _tiny_batch(step):
+    r = np.random.default_rng(step)
+    return {"x": r.normal(size=(4, 3)).astype(np.float32), "y": r.normal(size=(4, 2)).astype(np.float32)}
+
+
+def test_fit_interrupted_then_resumed_equals_straight(tmp_path):
+    """The JAX front end: the same interruption as the host test, through fit and orbax checkpoints."""
+    import optax
+
+    class Stop(Exception):
+        pass
+
+    def run_fit(d, resume=False, stop_at=None):
+        def batch_fn(s):
+            if stop_at is not None and s >= stop_at:
+                raise Stop
+            return _tiny_batch(s)
+
+        cfg = LoopConfig(total_steps=12, ckpt_every=4, eval_every=2, patience=3, log_path=str(d / "log.csv"),
+                         ckpt_dir=str(d / "ck"), resume=resume, progress=False)
+        state = TrainState.create(_Tiny(), optax.adam(0.05), seed=0)
+        return fit(state, make_train_step(_tiny_loss), batch_fn, cfg,
+                   eval_fn=lambda st: {"loss": ES_TABLE[int(st.step)]})
+
+    from brainvla_jax.train import make_train_step
+
+    ref, href = run_fit(tmp_path / "a")
+    assert href.stopped_early and int(ref.step) == 8
+    with pytest.raises(Stop):
+        run_fit(tmp_path / "b", stop_at=7)
+    assert int(_read_csv(tmp_path / "b" / "log.csv")[-1]["step"]) == 7
+    got, hist = run_fit(tmp_path / "b", resume=True)
+    assert hist.start_step == 4 and hist.stopped_early and int(got.step) == 8
+    assert hist.best_step == 2 and int(hist.best_state.step) == 2
+    np.testing.assert_array_equal(np.asarray(got.params["w"][...]), np.asarray(ref.params["w"][...]))
+    assert _no_time(_read_csv(tmp_path / "b" / "log.csv")) == _no_time(_read_csv(tmp_path / "a" / "log.csv"))
+    assert [r["step"] for r in hist.evals] == [2, 4, 6, 8]

@@ -265,9 +265,10 @@ def _improves(value: float, best: float | None, cfg: LoopConfig) -> bool:
 def _prune(ckpts: Checkpoints, keep: int | None, protect: set) -> None:
     if keep is None or not hasattr(ckpts, "delete"):
         return
-    latest = [s for s in sorted(ckpts.steps()) if s not in protect]
-    for s in latest[:-keep]:
-        ckpts.delete(s)
+    steps = sorted(ckpts.steps())
+    for s in steps[:-keep]:
+        if s not in protect:
+            ckpts.delete(s)
 
 
 def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cfg: LoopConfig, *,
