@@ -214,3 +214,47 @@ def test_jitted_stage_c_step_equals_eager(tok):
     policy.model.train()
     with pytest.raises(ValueError, match="frozen policy"):
         policy_action_loss_and_grad(unfrozen, enc(params, batch), batch["images"], None, None)
+
+
+def test_stage_b_interrupted_run_resumes_its_early_stopping_and_logs(tmp_path, tok):
+    """Stopped during step 8 with checkpoint 6 unusable (its trainer state lost): the resume starts from 4, drops
+    the stale eval row of step 6, restores the patience count and stops at step 8 like the straight run, with the
+    same trainables and the same logs."""
+    table = {2: 2.0, 4: 3.0, 6: 2.5, 8: 2.6, 10: 1.0}  # best at 2; patience 3 -> stop at 8
+    cfg = StageBConfig(steps=10, batch_size=2, save_every=2, log_every=1, lr=1e-3, augment=False)
+
+    class Stop(Exception):
+        pass
+
+    def run(d, resume=False, stop_at=None):
+        seen = {}
+
+        def batches(s):
+            if stop_at is not None and s >= stop_at:
+                raise Stop
+            seen["step"] = s + 1  # the model's step after this batch
+            return fixed_batch(s)
+
+        m = build_policy(get_config("tiny-d2"), seed=5)
+        res = train_stage_b(m, tok, batches, STATS, d, cfg, resume=resume, progress=False, patience=3,
+                            eval_fn=lambda model: {"val_loss": table[seen["step"]]})
+        return m, res
+
+    m_a, res_a = run(tmp_path / "a")
+    assert res_a["step"] == 8 and res_a["best_step"] == 2
+    assert res_a["best_checkpoint"] == tmp_path / "a" / "checkpoint-000002"
+    with pytest.raises(Stop):
+        run(tmp_path / "b", stop_at=7)
+    (tmp_path / "b" / "checkpoint-000006" / "trainer_state.pt").unlink()
+    m_b, res_b = run(tmp_path / "b", resume=True)
+    assert [s for s, _ in res_b["history"]] == [5, 6, 7, 8] and res_b["step"] == 8 and res_b["best_step"] == 2
+    ta, tb = _trainables(m_a), _trainables(m_b)
+    for n in ta:
+        torch.testing.assert_close(tb[n], ta[n], rtol=0, atol=0, msg=n)
+    for name in ("log.csv", "eval.csv"):
+        ra = list(csv.DictReader(open(tmp_path / "a" / name)))
+        rb = list(csv.DictReader(open(tmp_path / "b" / name)))
+        assert [r["step"] for r in rb] == [r["step"] for r in ra], name  # no duplicated or stale rows
+        keep = ("step", "loss") if name == "log.csv" else tuple(ra[0])
+        assert [{k: r[k] for k in keep} for r in rb] == [{k: r[k] for k in keep} for r in ra], name
+    assert [r["step"] for r in csv.DictReader(open(tmp_path / "b" / "eval.csv"))] == ["2", "4", "6", "8"]

@@ -162,6 +162,26 @@ def test_count_rejects_non_positive(value):
     assert rundir.count(None, 10) == 10
 
 
+def test_fit_in_a_run_directory_refuses_another_run_and_skips_its_checkpoints(tmp_path, capsys):
+    d = tmp_path / "r"
+    rd = rundir.prepare_run_dir(d, FP, resume=False, artifacts=("ckpt", "log.csv"))
+    cfg = LoopConfig(total_steps=3, ckpt_dir=str(d / "ckpt"), ckpt_every=1, log_path=str(d / "log.csv"),
+                     progress=False)
+    fit(_state(), make_train_step(_loss), _batch, cfg, run_id=rd.run_id)
+    other = rundir.fingerprint("stage_x", config={"lr": 1e-2, "preset": "debug"}, data={"content_sha256": "abc"}, seed=0)
+    before = snapshot(d)
+    with pytest.raises(ValueError, match=r"another run.*config\.lr: 0\.001 \(that run\) vs 0\.01"):
+        rundir.prepare_run_dir(d, other, resume=True, artifacts=("ckpt", "log.csv"))
+    assert snapshot(d) == before
+    # checkpoints that carry another run's id are never resumed from: that run starts from step 0
+    resumed = LoopConfig(**{**cfg.__dict__, "resume": True, "total_steps": 4})
+    state, hist = fit(_state(), make_train_step(_loss), _batch, resumed, run_id=rundir.digest(other))
+    assert hist.start_step == 0 and int(state.step) == 4
+    assert capsys.readouterr().err.count("belongs to another run") == 3
+    state, hist = fit(_state(), make_train_step(_loss), _batch, resumed, run_id=rundir.digest(other))
+    assert hist.start_step == 4  # its own checkpoint now
+
+
 # ---- stage B and C through the CLI ------------------------------------------------------------------------------
 
 def _copy_run(policy_run, tmp_path):
