@@ -271,6 +271,38 @@ def _prune(ckpts: Checkpoints, keep: int | None, protect: set) -> None:
             ckpts.delete(s)
 
 
+def _resume(init_state, cfg: LoopConfig, ckpts, run_id, report, where, strict: bool):
+    """(state, loop state, resumed step or None): the newest checkpoint of this run when ``cfg.resume``."""
+    meta = fresh_loop_state()
+    if cfg.resume and ckpts is not None:
+        found = restore_newest(ckpts, init_state, run_id, report, where=where)
+        if found is not None:
+            state, saved, start = found
+            meta.update({k: saved[k] for k in LOOP_STATE if k in saved})
+            return state, meta, start
+        if strict and ckpts.steps():
+            raise ValueError(f"--resume: none of the {len(ckpts.steps())} checkpoints in {cfg.ckpt_dir} restores "
+                             "(see above); pass --force to discard them and start over.")
+    return init_state, meta, None
+
+
+def _evaluate(eval_fn, state, done: int, cfg: LoopConfig, meta: dict, prefix: str):
+    """One evaluation: (log row, monitored value, improved, stop); updates the loop state ``meta``."""
+    val = {k: float(v) for k, v in eval_fn(state).items()}
+    if cfg.monitor not in val:
+        raise ValueError(f"LoopConfig.monitor={cfg.monitor!r} is not a key of eval_fn's result "
+                         f"{sorted(val)}; set monitor to one of them.")
+    value, stop = val[cfg.monitor], False
+    improved = _improves(value, meta["best_value"], cfg)
+    if improved:
+        meta.update(best_value=value, best_step=done, bad_evals=0)
+    else:
+        meta["bad_evals"] += 1
+        if cfg.patience is not None and meta["bad_evals"] >= cfg.patience:
+            stop = meta["stopped_early"] = True
+    return {"step": done, **{f"{prefix}{k}": v for k, v in val.items()}}, value, improved, stop
+
+
 def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cfg: LoopConfig, *,
              eval_fn: Callable[[Any], Mapping[str, float]] | None = None, ckpts: Checkpoints | None = None,
              best_ckpts: Checkpoints | None = None, run_id: str | None = None, start_step: int = 0,
@@ -279,6 +311,9 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
              log_header: list[str] | None = None, log_row: Callable[[dict], dict] | None = None,
              report=None, where: str | None = None) -> tuple[Any, History]:
     """Run ``step_fn`` from the start (or the newest checkpoint of this run) to ``cfg.total_steps``.
+
+    (One function on purpose: the order within a step — step, log row, evaluation, checkpoint, prune — is the
+    run-directory contract; about 60 lines of code beside this docstring.)
 
     Args:
       init_state: the initial state (also the restore template on resume).
@@ -305,18 +340,8 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
         raise ValueError("patience (early stopping) needs an eval_fn.")
     report = report or _stderr
     where = (f" in {cfg.ckpt_dir}" if cfg.ckpt_dir else "") if where is None else where
-    meta = fresh_loop_state()
-    state, start, resumed = init_state, int(start_step), False
-    if cfg.resume and ckpts is not None:
-        found = restore_newest(ckpts, init_state, run_id, report, where=where)
-        if found is not None:
-            state, saved, start = found
-            meta.update({k: saved[k] for k in LOOP_STATE if k in saved})
-            resumed = True
-        elif strict_resume and ckpts.steps():
-            raise ValueError(f"--resume: none of the {len(ckpts.steps())} checkpoints in {cfg.ckpt_dir} restores "
-                             "(see above); pass --force to discard them and start over.")
-    resume_step = start if resumed else None
+    state, meta, resume_step = _resume(init_state, cfg, ckpts, run_id, report, where, strict_resume)
+    start = int(start_step) if resume_step is None else resume_step
     log = CsvLog(cfg.log_path, resume_step, header=log_header, row_fn=log_row,
                  time_column=log_header is None)
     elog = CsvLog(eval_log_path, resume_step, time_column=False) if eval_log_path is not None else None
@@ -351,31 +376,19 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
                     bar.set_postfix(loss=f"{row['loss']:.4g}", refresh=False)
             stop = force_ckpt = False
             if eval_fn is not None and cfg.eval_every and (done % cfg.eval_every == 0 or (last and cfg.eval_at_end)):
-                val = {k: float(v) for k, v in eval_fn(state).items()}
-                if cfg.monitor not in val:
-                    raise ValueError(f"LoopConfig.monitor={cfg.monitor!r} is not a key of eval_fn's result "
-                                     f"{sorted(val)}; set monitor to one of them.")
-                erow = {"step": done, **{f"{eval_prefix}{k}": v for k, v in val.items()}}
+                erow, value, improved, stop = _evaluate(eval_fn, state, done, cfg, meta, eval_prefix)
                 if elog is not None:
                     elog.append(erow)
                 else:
                     row = {**(row or {"step": done}), **erow}
                     hist.evals.append(erow)
-                value = val[cfg.monitor]
-                if _improves(value, meta["best_value"], cfg):
-                    meta.update(best_value=value, best_step=done, bad_evals=0)
-                    if cfg.keep_best:
-                        if snapshot is not None:
-                            best_state = snapshot(state)
-                        if best_ckpts is not None:
-                            best_ckpts.save(done, state, {"value": value, **({"run_id": run_id} if run_id else {})})
-                        else:
-                            force_ckpt = True
-                else:
-                    meta["bad_evals"] += 1
-                    if cfg.patience is not None and meta["bad_evals"] >= cfg.patience:
-                        stop = True
-                        meta["stopped_early"] = True
+                if improved and cfg.keep_best:
+                    if snapshot is not None:
+                        best_state = snapshot(state)
+                    if best_ckpts is not None:
+                        best_ckpts.save(done, state, {"value": value, **({"run_id": run_id} if run_id else {})})
+                    else:
+                        force_ckpt = True  # the best is a checkpoint of ckpts (kept when pruning)
             meta["elapsed"] = time.perf_counter() - t0
             if row is not None:
                 row["time"] = meta["elapsed"]
