@@ -232,6 +232,22 @@ def test_checkpoint_round_trip_keep_and_errors(tmp_path):
         Checkpointer(tmp_path / "empty").restore(like=st)
 
 
+def test_best_checkpointer_keeps_the_best_value_not_the_newest(tmp_path):
+    """fit's ``best/`` manager: orbax's best_fn decides what stays (a worse save is dropped, also on reopen)."""
+    st = new_state()
+    ck = Checkpointer(tmp_path / "best", keep=1, best_mode="min")
+    ck.save(2, st, {"value": 3.0})
+    ck.save(4, st, {"value": 2.0})
+    ck.save(6, st, {"value": 2.5})
+    assert ck.all_steps() == [4]
+    ck.close()
+    with Checkpointer(tmp_path / "best", keep=1, best_mode="max") as hi:
+        hi.save(8, st, {"value": 2.1})
+        assert hi.all_steps() == [8] and hi.restore(like=st)[1] == {"value": 2.1}
+    with pytest.raises(ValueError, match="best_mode"):
+        Checkpointer(tmp_path / "x", best_mode="lowest")
+
+
 def _read_csv(path):
     with open(path, newline="") as f:
         return list(csv.DictReader(f))

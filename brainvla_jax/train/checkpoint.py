@@ -61,23 +61,30 @@ class Checkpointer:
     >>> state, meta = ck.restore(like=state)             # doctest: +SKIP
     """
 
-    def __init__(self, directory: str | os.PathLike, keep: int | None = 3):
+    def __init__(self, directory: str | os.PathLike, keep: int | None = 3, best_mode: str | None = None):
         if keep is not None and keep < 1:
             raise ValueError(f"keep must be >= 1 or None (keep all), got {keep}.")
+        if best_mode not in (None, "min", "max"):
+            raise ValueError(f"best_mode must be None, 'min' or 'max', got {best_mode!r}.")
         self.directory = os.path.abspath(os.fspath(directory))
+        self.best_mode = best_mode
+        # best_mode: orbax keeps the ``keep`` checkpoints with the best ``meta["value"]`` (best_fn), not the newest
+        best = dict(best_fn=lambda m: m["value"], best_mode=best_mode) if best_mode else {}
         opts = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False,
-                                            cleanup_tmp_directories=True, create=True)
+                                            cleanup_tmp_directories=True, create=True, **best)
         self._mgr = ocp.CheckpointManager(self.directory, options=opts)
 
     def save(self, step: int, state: TrainState, meta: dict[str, Any] | None = None) -> None:
-        """Write ``state`` (and JSON ``meta``) as checkpoint ``step``; returns when it is on disk."""
+        """Write ``state`` (and JSON ``meta``) as checkpoint ``step``; returns when it is on disk. With
+        ``best_mode``, ``meta["value"]`` is the checkpoint's metric."""
         tree = _tree(state)
         meta = {**dict(meta or {}), "state_sha256": tree_digest(tree)}
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
         self._mgr.reload()
         if int(step) in self._mgr.all_steps():  # a damaged one skipped on resume, now recomputed
             self._mgr.delete(int(step))
-        self._mgr.save(int(step), args=args, force=True)
+        metrics = {"value": float(meta["value"])} if self.best_mode else None
+        self._mgr.save(int(step), args=args, force=True, metrics=metrics)
         self._mgr.wait_until_finished()
 
     def latest_step(self) -> int | None:

@@ -182,7 +182,7 @@ def fit(init_state: TrainState, train_step_fn: StepFn, batch_fn: Callable[[int],
     repl = NamedSharding(mesh, P())
 
     ck = Checkpointer(cfg.ckpt_dir, keep=cfg.keep) if cfg.ckpt_dir else None
-    best_ck = (Checkpointer(os.path.join(cfg.ckpt_dir, "best"), keep=1)
+    best_ck = (Checkpointer(os.path.join(cfg.ckpt_dir, "best"), keep=1, best_mode=cfg.mode)
                if cfg.ckpt_dir and cfg.keep_best and eval_fn is not None else None)
     jitted = {}
 
