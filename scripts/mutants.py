@@ -175,7 +175,7 @@ MUTANTS: list[Mutant] = [
            ("tests/test_train.py::test_best_checkpointer_keeps_the_best_value_not_the_newest",),
            "fit's best/ checkpoint manager keeps the best evaluation (orbax best_fn), not the newest save"),
     Mutant("stage_b_forgets_loop_state",
-           (("vla_bridge/train.py",
+           (("vla_bridge/oft_checkpoints.py",
              "meta = json.loads((ck / LOOP_STATE).read_text()) if (ck / LOOP_STATE).is_file() else {}",
              "meta = {}"),),
            ("tests/test_vla_train.py::test_stage_b_interrupted_run_resumes_its_early_stopping_and_logs",),

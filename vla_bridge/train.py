@@ -38,16 +38,14 @@ from typing import Callable, Literal, Mapping
 import torch
 import torch.nn.functional as F
 
-from vla_bridge.checkpoint import RootWeights, _find_extra, _load_module_strict, _read_extra, save_policy
+from vla_bridge.checkpoint import RootWeights
 from vla_bridge.dlpack import to_torch, torch_to_jax
+from vla_bridge.oft_checkpoints import CHECKSUMS, LOOP_STATE, TRAINER_STATE, OFTCheckpoints  # noqa: F401
 from vla_bridge.oft import OFTPolicyModel, apply_lora, stage_b_batch, trainable_parameter_count
 from vla_bridge.policy import BoundsQ99, TorchVLAPolicy, select_statistics
 from vla_bridge.prismatic import preprocess_images
 from vla_bridge.tokenizer import PromptTokenizer
 
-TRAINER_STATE = "trainer_state.pt"
-LOOP_STATE = "loop_state.json"
-CHECKSUMS = "checksums.json"
 #: Batch entries read by the torch policy in stage C; the encoder / alignment functions get the rest.
 TORCH_KEYS = ("images", "proprio", "actions", "proprio_norm", "actions_norm", "instructions")
 
@@ -109,63 +107,6 @@ def prepare_for_stage_b(model: OFTPolicyModel, *, lora: bool = True, full_backbo
     if model.proprio_projector is not None:
         model.proprio_projector.requires_grad_(True)
     return model
-
-
-def _checkpoints(out_dir: Path) -> dict[int, Path]:
-    return {int(p.name.split("-")[1]): p for p in out_dir.glob("checkpoint-*")
-            if p.is_dir() and p.name.split("-")[1].isdigit() and (p / TRAINER_STATE).is_file()}
-
-
-def _file_hashes(ck: Path) -> dict[str, str]:
-    import hashlib
-
-    out = {}
-    for f in sorted(ck.rglob("*")):
-        if f.is_file() and f.name != CHECKSUMS:
-            h = hashlib.sha256()
-            with open(f, "rb") as fh:
-                for blk in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(blk)
-            out[str(f.relative_to(ck))] = h.hexdigest()
-    return out
-
-
-def _check_checkpoint(ck: Path, run_id: str) -> str | None:
-    """Why checkpoint ``ck`` must not be resumed from (None: its checksums and run id are right)."""
-    import json
-
-    try:
-        rec = json.loads((ck / CHECKSUMS).read_text())
-    except (OSError, ValueError) as e:
-        return f"no readable {CHECKSUMS} ({type(e).__name__})"
-    if rec.get("run_id") != run_id:
-        return "it belongs to another run"
-    now = _file_hashes(ck)
-    bad = sorted(k for k in set(rec.get("files", {})) | set(now) if rec.get("files", {}).get(k) != now.get(k))
-    return f"checksum mismatch in {', '.join(bad[:3])}" if bad else None
-
-
-def _finite_trainables(model) -> bool:
-    return all(bool(torch.isfinite(p).all()) for p in model.parameters() if p.requires_grad)
-
-
-def _load_trainables_(model: OFTPolicyModel, ckpt: Path) -> None:
-    from peft.utils import set_peft_model_state_dict
-    from safetensors.torch import load_file
-
-    dev = next(model.parameters()).device
-    for kind in ("action_head", "proprio_projector"):
-        mod = getattr(model, kind)
-        if mod is not None:
-            sd = _read_extra(_find_extra(ckpt, kind, None), dev)
-            own = mod.state_dict()
-            _load_module_strict(mod, {k: v.to(own[k].dtype) if k in own else v for k, v in sd.items()}, kind,
-                                assign=False)  # in place: the optimizer already holds these Parameters
-    if model.has_lora:
-        sd = load_file(str(ckpt / "lora_adapter" / "adapter_model.safetensors"), device=str(dev))
-        res = set_peft_model_state_dict(model.vla, sd)
-        if getattr(res, "unexpected_keys", None):
-            raise ValueError(f"resume: adapter keys not in the model: {res.unexpected_keys[:5]}")
 
 
 def _batch_tensors(batch: Mapping, act_norm: BoundsQ99, prop_norm: BoundsQ99 | None, device, cfg):
@@ -230,80 +171,15 @@ class _Trainer:
         params = [p for _, p in self.model.named_parameters() if p.requires_grad]
         self.opt = torch.optim.AdamW(params, lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
 
+    def restore_backbone_(self, ck: Path):
+        """full_backbone: the whole backbone trained; load it, then an optimizer over its new Parameters."""
+        from vla_bridge.checkpoint import load_backbone_weights_
 
-class OFTCheckpoints:
-    """The loop's checkpoint hooks (:class:`brainvla_jax.train.run.Checkpoints`) for stage B: ``checkpoint-{step:06d}/``
-    in the OpenVLA-OFT layout + ``trainer_state.pt`` (optimizer, step, RNG) + ``loop_state.json`` (the loop's
-    early-stopping state) + ``checksums.json`` (sha256 of every file + the run id), written under a temporary
-    name and renamed. A checkpoint without ``loop_state.json`` (written before the one loop) restores with a
-    fresh early-stopping state."""
-
-    def __init__(self, out: Path, run_id: str, tokenizer, save_kw: dict):
-        self.out, self.run_id, self.tokenizer, self.save_kw = out, run_id, tokenizer, save_kw
-        self.last: Path | None = None
-
-    def path(self, step: int) -> Path:
-        return self.out / f"checkpoint-{step:06d}"
-
-    def label(self, step: int) -> str:
-        return self.path(step).name
-
-    def steps(self) -> list[int]:
-        return sorted(_checkpoints(self.out))
-
-    def save(self, step: int, tr: _Trainer, meta: dict) -> None:
-        import json
-        import shutil
-
-        from brainvla_jax import outputs
-
-        ck, dev = self.path(step), next(tr.model.parameters()).device
-        with outputs.atomic_write(ck, "checkpoint") as tmp:  # complete (with checksums) before it has its name
-            save_policy(tmp, tr.model, self.tokenizer, step=step, **self.save_kw)
-            st = {"step": step, "optimizer": tr.opt.state_dict(), "rng_aug": tr.gen.get_state(),
-                  "rng_torch": torch.get_rng_state()}
-            if dev.type == "cuda":
-                st["rng_cuda"] = torch.cuda.get_rng_state(dev)
-            torch.save(st, tmp / TRAINER_STATE)
-            (tmp / LOOP_STATE).write_text(json.dumps(meta, indent=1))
-            (tmp / CHECKSUMS).write_text(json.dumps({"run_id": self.run_id, "files": _file_hashes(tmp)}, indent=1))
-            if ck.is_dir() and not ck.is_symlink():
-                shutil.rmtree(ck)  # an earlier save of this same step of this run
-        self.last = ck
-
-    def delete(self, step: int) -> None:
-        import shutil
-
-        shutil.rmtree(self.path(step))
-
-    def restore(self, step: int, tr: _Trainer) -> tuple[_Trainer, dict]:
-        import json
-
-        from brainvla_jax.train.run import Rejected
-
-        ck, model = self.path(step), tr.model
-        why = _check_checkpoint(ck, self.run_id)
-        if why is not None:
-            raise Rejected(why)
-        dev = next(model.parameters()).device
-        if tr.cfg.full_backbone:  # the whole backbone trained: load it, then an optimizer over its new Parameters
-            from vla_bridge.checkpoint import load_backbone_weights_
-
-            load_backbone_weights_(model.vla, ck, device=dev)
-            model.backbone.rebuild_rotary_(dev)
-            prepare_for_stage_b(model, lora=tr.cfg.lora, full_backbone=True)
-            tr.new_optimizer()
-        _load_trainables_(model, ck)
-        st = torch.load(ck / TRAINER_STATE, map_location="cpu", weights_only=True)
-        if not _finite_trainables(model):
-            raise Rejected("non-finite weights")
-        tr.opt.load_state_dict(st["optimizer"])
-        tr.gen.set_state(st["rng_aug"])
-        torch.set_rng_state(st["rng_torch"])
-        if dev.type == "cuda" and "rng_cuda" in st:
-            torch.cuda.set_rng_state(st["rng_cuda"], dev)
-        meta = json.loads((ck / LOOP_STATE).read_text()) if (ck / LOOP_STATE).is_file() else {}
-        return tr, {**meta, "run_id": self.run_id}
+        dev = next(self.model.parameters()).device
+        load_backbone_weights_(self.model.vla, ck, device=dev)
+        self.model.backbone.rebuild_rotary_(dev)
+        prepare_for_stage_b(self.model, lora=self.cfg.lora, full_backbone=True)
+        self.new_optimizer()
 
 
 def _stage_b_step(tokenizer, act_norm, prop_norm, history: list):
