@@ -171,3 +171,17 @@ def test_lstm_is_causal_and_sees_one_window(small_sessions):
     c3 = c.copy()
     c3[:300] = 5  # more than window_bins (20) before bin 320: no influence there
     np.testing.assert_allclose(predict_lstm(state, c3, stats=stats)[320:], a[320:], atol=1e-6)
+
+
+def test_lstm_resumes_through_the_loop(small_sessions, tmp_path):
+    """The LSTM trains through the one loop: 2 epochs, then resumed to 3, equals 3 epochs straight."""
+    train, val = small_sessions[:2], small_sessions[2:]
+    cfg = _small_cfg(max_epochs=3, steps_per_epoch=4)
+    ref, h_ref = train_lstm(train, val, cfg, seed=0, progress=False)
+    d = tmp_path / "lstm"
+    kw = dict(log_path=str(d / "log.csv"), ckpt_dir=str(d / "ck"), progress=False)
+    train_lstm(train, val, _small_cfg(max_epochs=2, steps_per_epoch=4), seed=0, **kw)
+    got, h = train_lstm(train, val, cfg, seed=0, resume=True, **kw)
+    assert h["loop"].start_step == 8 and h["epochs"] == 3
+    assert h["val_loss"] == h_ref["val_loss"] and h["train_loss"] == h_ref["train_loss"]
+    np.testing.assert_array_equal(predict_lstm(got, val[0][0]), predict_lstm(ref, val[0][0]))
