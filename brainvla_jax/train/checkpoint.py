@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import hashlib
 import os
-import sys
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from brainvla_jax.train.run import restore_newest
 from brainvla_jax.train.state import TrainState
 
 
@@ -61,23 +61,30 @@ class Checkpointer:
     >>> state, meta = ck.restore(like=state)             # doctest: +SKIP
     """
 
-    def __init__(self, directory: str | os.PathLike, keep: int | None = 3):
+    def __init__(self, directory: str | os.PathLike, keep: int | None = 3, best_mode: str | None = None):
         if keep is not None and keep < 1:
             raise ValueError(f"keep must be >= 1 or None (keep all), got {keep}.")
+        if best_mode not in (None, "min", "max"):
+            raise ValueError(f"best_mode must be None, 'min' or 'max', got {best_mode!r}.")
         self.directory = os.path.abspath(os.fspath(directory))
+        self.best_mode = best_mode
+        # best_mode: orbax keeps the ``keep`` checkpoints with the best ``meta["value"]`` (best_fn), not the newest
+        best = dict(best_fn=lambda m: m["value"], best_mode=best_mode) if best_mode else {}
         opts = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False,
-                                            cleanup_tmp_directories=True, create=True)
+                                            cleanup_tmp_directories=True, create=True, **best)
         self._mgr = ocp.CheckpointManager(self.directory, options=opts)
 
     def save(self, step: int, state: TrainState, meta: dict[str, Any] | None = None) -> None:
-        """Write ``state`` (and JSON ``meta``) as checkpoint ``step``; returns when it is on disk."""
+        """Write ``state`` (and JSON ``meta``) as checkpoint ``step``; returns when it is on disk. With
+        ``best_mode``, ``meta["value"]`` is the checkpoint's metric."""
         tree = _tree(state)
         meta = {**dict(meta or {}), "state_sha256": tree_digest(tree)}
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
         self._mgr.reload()
         if int(step) in self._mgr.all_steps():  # a damaged one skipped on resume, now recomputed
             self._mgr.delete(int(step))
-        self._mgr.save(int(step), args=args, force=True)
+        metrics = {"value": float(meta["value"])} if self.best_mode else None
+        self._mgr.save(int(step), args=args, force=True, metrics=metrics)
         self._mgr.wait_until_finished()
 
     def latest_step(self) -> int | None:
@@ -132,19 +139,7 @@ class Checkpointer:
                       ) -> tuple[TrainState, dict[str, Any], int] | None:
         """The newest checkpoint that restores and validates (tree, finite values, checksum, ``run_id`` when
         given), as ``(state, meta, step)``; None if there is none. Skipped checkpoints are reported (stderr)."""
-        report = report or (lambda m: print(m, file=sys.stderr, flush=True))
-        for step in sorted(self.all_steps(), reverse=True):
-            try:
-                state, meta = self.restore(like, step)
-            except Exception as e:  # orbax / tensorstore raise many types for a damaged checkpoint
-                msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
-                report(f"resume: skipping checkpoint {step} in {self.directory}: {type(e).__name__}: {msg}")
-                continue
-            if run_id is not None and meta.get("run_id") not in (None, run_id):
-                report(f"resume: skipping checkpoint {step} in {self.directory}: it belongs to another run")
-                continue
-            return state, meta, step
-        return None
+        return restore_newest(OrbaxCheckpoints(self), like, run_id, report, where=f" in {self.directory}")
 
     def close(self) -> None:
         self._mgr.close()
@@ -154,3 +149,20 @@ class Checkpointer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class OrbaxCheckpoints:
+    """The loop's :class:`brainvla_jax.train.run.Checkpoints` hooks over a :class:`Checkpointer` (orbax's
+    ``CheckpointManager`` keeps the last ``keep`` itself: no ``delete`` hook)."""
+
+    def __init__(self, ck: Checkpointer):
+        self.ck = ck
+
+    def steps(self) -> list[int]:
+        return self.ck.all_steps()
+
+    def save(self, step: int, state: TrainState, meta: dict) -> None:
+        self.ck.save(step, state, meta)
+
+    def restore(self, step: int, like: TrainState) -> tuple[TrainState, dict[str, Any]]:
+        return self.ck.restore(like, step)
