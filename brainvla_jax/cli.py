@@ -254,6 +254,11 @@ def quickstart(out: Path = typer.Option(Path("runs/quickstart"), help="output fo
                         baselines=which)
 
 
+from brainvla_jax.falcon_cli import register as _register_falcon  # noqa: E402  (brainvla falcon-eval)
+
+_register_falcon(app)
+
+
 def main():  # console script
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # JAX and torch share one GPU
     app()
