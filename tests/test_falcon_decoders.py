@@ -163,8 +163,9 @@ def test_falcon_evaluator_scores_our_baselines(h1_data, kind, tmp_path):
     assert sorted(p.name for p in files) == sorted(p.name for p in sp.minival) and len(files) == 2
     res = falcon.evaluate(dec, files, "h1")
     f, o = res["falcon"], res["ours"]
-    np.testing.assert_allclose(list(f["per_day"].values()), list(o["per_day"].values()), atol=1e-9)
-    np.testing.assert_allclose(f["R2 Mean"], o["R2 Mean"], atol=1e-9)
+    # FALCON's sklearn R² runs in the predictions' float32, ours in float64: equal to float32 rounding
+    np.testing.assert_allclose(list(f["per_day"].values()), list(o["per_day"].values()), atol=1e-5)
+    np.testing.assert_allclose(f["R2 Mean"], o["R2 Mean"], atol=1e-5)
     assert np.isfinite(f["R2 Mean"]) and res["normalized_latency"] > 0
     # what FALCON collected is our decoder streamed over its own loader's counts (batching padded two files)
     preds, _, masks, _ = falcon.falcon_predict(dec, files, "h1")
@@ -177,6 +178,18 @@ def test_falcon_evaluator_scores_our_baselines(h1_data, kind, tmp_path):
     np.testing.assert_allclose(again.stream.decode(counts), stream.decode(counts), atol=1e-6)
     meta = streaming.read_meta(tmp_path / kind)
     assert meta["kind"] == kind and "training" in meta["normalisation"]
+
+
+def test_streaming_modules_never_import_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys; import brainvla_jax.streaming, brainvla_jax.falcon_cli, brainvla_jax.cli; "
+            "print('torch' in sys.modules, 'falcon_challenge' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("False False")
 
 
 def test_bundles_refuse_the_wrong_kind(tmp_path):
@@ -257,7 +270,7 @@ def test_falcon_evaluator_scores_brainvla(debug_stores, brainvla_m2):
     res = falcon.evaluate(falcon.load_decoder(bundle), files, "m2")
     f, o = res["falcon"], res["ours"]
     assert np.isfinite(f["R2 Mean"])
-    np.testing.assert_allclose(list(f["per_day"].values()), list(o["per_day"].values()), atol=1e-9)
+    np.testing.assert_allclose(list(f["per_day"].values()), list(o["per_day"].values()), atol=1e-5)
 
 
 def test_readme_decoder_example_runs(brainvla_m2):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -135,7 +136,9 @@ def eval_files(data: str | Path, dataset: str, split: str) -> list[Path]:
             else:
                 os.environ["EVAL_DATA_PATH"] = old
     if split == "held_out":
-        files = splits.discover(data, dataset).test
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*sessions not found.*")  # synthetic trees hold a subset
+            files = splits.discover(data, dataset).test
         if not files:
             raise ValueError(f"no held-out calib files of {dataset} under {data}.")
         return files
@@ -269,7 +272,9 @@ def falcon_eval(decoder: str, data: str | Path, split: str, dataset: str = "h1",
         raise ValueError("--decoder brainvla needs --bundle DIR (write one with BrainVLADecoder.save, e.g. "
                          "BrainVLADecoder.from_runs(store, policy_dir, encoder_dir).save(DIR)).")
     else:
-        sp = splits.discover(data, dataset)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*sessions not found.*")
+            sp = splits.discover(data, dataset)
         if not sp.train:
             raise ValueError(f"no held-in calib training files of {dataset} under {data}.")
         cfg = get_pipeline(preset)
