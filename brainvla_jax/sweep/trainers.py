@@ -1,0 +1,513 @@
+"""The JAX trainers of a sweep, each two ways: K cells in one vmapped program, or one cell through the
+existing single-model trainer (the reference the vmapped path must equal, and the sequential benchmark arm).
+
+- ``poyo``: :class:`brainvla_jax.baselines.poyo.POYOReadout` on ``poyo_mse_loss`` (the spike encoder with
+  the velocity objective), data as ``pipeline._poyo_predict`` builds it (``StoreSampler`` over the training
+  split's eval-mask bins, targets in units of the training std), budget as there; single-model trainer:
+  :func:`brainvla_jax.baselines.poyo.train_poyo`.
+- ``lstm``: :class:`brainvla_jax.baselines.lstm.LSTMDecoder`, data from ``pipeline.session_arrays`` as
+  ``pipeline.run_baselines`` builds it; single-model trainer: :func:`brainvla_jax.baselines.lstm.train_lstm`.
+  Its loss is a closure inside ``train_lstm`` (not importable), so the vmapped step states the same objective
+  (masked MSE in scaled target units) itself; the equality test guards that they agree.
+- ``mlp``: the "w/o VLA" lightweight decoder (:mod:`brainvla_jax.sweep.mlp`).
+
+A data fraction keeps the first ``fraction`` of the training episodes of every session
+(``StoreSampler(fraction=)``'s rule); a seed sets the initialisation, the step PRNG keys and the data order.
+Every cell of a group reads one shared token array per step (the union of the cells' samples, tokenized once)
+through its own gather indices; targets and normalisation statistics are per cell.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from brainvla_jax.sweep import engine
+
+TOKEN_KEYS = ("unit", "time", "type", "mask")
+
+
+# ------------------------------------------------------------------------------------------------------------
+# shared helpers
+
+
+def test_episodes(store, cfg) -> np.ndarray:
+    """The scored test episodes (``pipeline.limit_episodes`` of the test split, the preset's cap)."""
+    from brainvla_jax import pipeline
+
+    return pipeline.limit_episodes(store, store.episode_ids("test"), cfg.max_test_episodes)
+
+
+def score_cell(store, eps: np.ndarray, pred_by_session: dict, sr: bool, method: str = "sweep") -> list[dict]:
+    """Per test session: ``{"session", "r2", "sr", "n_bins"}`` of decoded per-bin velocities.
+
+    R²: variance-weighted over eval-mask bins (``evaluate.score``'s rule). SR: D2 from the decoded velocities
+    (``evaluate.score``), D1 through the open-loop replay of ``pipeline.replay_and_score``; NaN when ``sr`` is off
+    (D1) — D2's SR costs nothing and is always given."""
+    from brainvla_jax import evaluate, metrics, pipeline
+
+    episodes = [store.episode(int(k)) for k in eps]
+    preds = [pred_by_session[e["session"]][int(e["start_bin"]):int(e["stop_bin"])] for e in episodes]
+    if store.dataset == "m2" or sr:
+        if store.dataset == "m2":
+            L = max(len(p) for p in preds)
+            acts = np.full((len(preds), L, preds[0].shape[1]), np.nan, np.float32)
+            for i, p in enumerate(preds):
+                acts[i, :len(p)] = p
+            res = evaluate.score(store.dataset, episodes, acts, method=method)
+        else:
+            res = pipeline.replay_and_score(store, eps, preds, method=method)
+        return [dict(session=s, r2=v["r2"], sr=v["sr"], n_bins=v["n_bins"]) for s, v in sorted(res.per_session.items())]
+    ys, ps, sids = [], [], []
+    for e, p in zip(episodes, preds):
+        keep = np.asarray(e["eval_mask"], bool) & np.all(np.isfinite(p), axis=-1)
+        ys.append(np.asarray(e["action"], np.float64)[keep]); ps.append(np.asarray(p, np.float64)[keep])
+        sids.append(e["session"])
+    r = metrics.session_r2(ys, ps, sids)
+    n = {}
+    for s, y in zip(sids, ys):
+        n[s] = n.get(s, 0) + len(y)
+    return [dict(session=s, r2=float(r["per_session"][s]), sr=float("nan"), n_bins=n[s]) for s in sorted(n)]
+
+
+def _union(rows_per_cell: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted union U of the cells' sample rows and each cell's indices into it ``[K, B]``."""
+    u = np.unique(np.concatenate(rows_per_cell))
+    return u, np.stack([np.searchsorted(u, r) for r in rows_per_cell]).astype(np.int32)
+
+
+def _take(shared, idx):
+    return jax.tree.map(lambda x: x[idx], shared)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# POYO: the spike encoder with the velocity (MSE) objective
+
+
+@dataclasses.dataclass
+class POYOData:
+    """One cell's data, exactly as ``pipeline._poyo_predict`` builds it (plus ``fraction`` and ``seed``)."""
+
+    sampler: object      # StoreSampler over the cell's training rows
+    scale: np.ndarray    # float64 [D], target scale (training std of the cell's rows)
+    val_batches: list    # fixed validation batches (targets in this cell's units)
+    total: int
+    every: int
+
+    def batch(self, step: int) -> dict:
+        return poyo_batch(self.sampler, self.scale, step)
+
+
+def poyo_batch(sampler, scale, step: int, idx: np.ndarray | None = None) -> dict:
+    """The POYO training batch of ``step`` (``pipeline._poyo_predict``'s ``to_batch``)."""
+    if idx is None:
+        idx = sampler.indices(step)
+    b = sampler.arrays(idx, ("action", "eval_mask"))
+    b.update(sampler.tokens(idx))
+    return dict(unit=b["unit"], time=b["time"], type=b["type"], mask=b["mask"],
+                target=(b["action"] / scale)[:, None, :].astype(np.float32), target_mask=b["eval_mask"][:, None])
+
+
+def poyo_batch_size(cfg) -> int:
+    return 32 if cfg.name.startswith("paper") else min(32, cfg.stage_c_batch)
+
+
+def poyo_data(store, cfg, fraction: float, seed: int, token_len: int | None = None) -> POYOData:
+    """One POYO cell's samplers, target scale, validation batches and budget (``_poyo_predict``'s rules)."""
+    from brainvla_jax.data.samples import StoreSampler
+
+    bs = poyo_batch_size(cfg)
+    kw = {} if token_len is None else dict(buckets=(token_len,))
+    train = StoreSampler(store, "train", bs, seed=seed, require_instruction=False, fraction=fraction, **kw)
+    val = StoreSampler(store, "val", bs, seed=1, require_instruction=False, **kw)
+    vel = store.column("bins", "action")
+    scale = np.nanstd(vel[train.data.rows], axis=0) + 1e-8
+    steps_per_epoch = max(1, len(train) // bs)
+    if cfg.baseline_steps_per_epoch is not None:
+        steps_per_epoch = min(steps_per_epoch, cfg.baseline_steps_per_epoch)
+    val_batches = [poyo_batch(val, scale, i) for i in range(min(8, max(1, len(val) // bs)))]
+    total, every = cfg.baseline_epochs * steps_per_epoch, steps_per_epoch
+    if cfg.poyo_steps is not None:
+        total, every = cfg.poyo_steps, min(cfg.poyo_eval_every, cfg.poyo_steps)
+    return POYOData(train, scale, val_batches, total, every)
+
+
+def poyo_model_config(cfg, store):
+    from brainvla_jax.baselines import poyo
+
+    D = 7 if store.dataset == "h1" else 2
+    pcfg = poyo.poyo_config(cfg.encoder, out_dim=D)
+    return dataclasses.replace(pcfg, encoder=dataclasses.replace(pcfg.encoder, n_units=max(pcfg.encoder.n_units,
+                                                                                             store.n_units)))
+
+
+def poyo_train_config(cfg, store, data: POYOData, seed: int):
+    from brainvla_jax.baselines import poyo
+
+    return poyo.POYOTrainConfig(model=poyo_model_config(cfg, store), total_steps=data.total, eval_every=data.every,
+                                patience=cfg.baseline_patience, seed=seed, progress=False)
+
+
+def poyo_token_len(store, cfg) -> int:
+    """One token length for every cell of a store: the full training split's (fractions only drop windows)."""
+    from brainvla_jax.data.samples import StoreSampler
+
+    tr = StoreSampler(store, "train", 1, require_instruction=False)
+    va = StoreSampler(store, "val", 1, require_instruction=False)
+    return max(tr.token_len, va.token_len)
+
+
+def poyo_fit_sequential(store, cfg, fraction: float, seed: int, token_len: int | None = None):
+    """One cell through the single-model trainer :func:`baselines.poyo.train_poyo` -> (model, data)."""
+    from brainvla_jax.baselines import poyo
+
+    data = poyo_data(store, cfg, fraction, seed, token_len)
+    model, _ = poyo.train_poyo(data.batch, data.val_batches, poyo_train_config(cfg, store, data, seed))
+    return model, data
+
+
+def _poyo_eval_sse(state, shared, per_cell):
+    pred = state.model()(*(shared[k] for k in TOKEN_KEYS))
+    err = (pred - per_cell["target"]) ** 2
+    m = jnp.broadcast_to(per_cell["target_mask"].astype(jnp.float32)[..., None], err.shape)
+    return jnp.sum(err * m), jnp.sum(m)
+
+
+def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None = None):
+    """Train K POYO cells (equal config but for fraction/seed, equal budget) in one vmapped program.
+
+    Returns (stacked final-best states, [POYOData per cell]); ``stacked`` holds the cell axis first (padding
+    cells beyond ``len(cells)`` included).
+    """
+    from brainvla_jax.baselines import poyo
+    from brainvla_jax.train.loop import make_train_step
+    from brainvla_jax.train.state import TrainState, make_optimizer
+    from flax import nnx
+
+    data = [poyo_data(store, cfg, c.fraction, c.seed, token_len) for c in cells]
+    if len({(d.total, d.every) for d in data}) != 1:
+        raise ValueError("poyo_fit_group: the cells' budgets differ; group them by poyo_plan first.")
+    tcfgs = [poyo_train_config(cfg, store, d, c.seed) for c, d in zip(cells, data)]
+    t0 = tcfgs[0]
+    states = []
+    for tc in tcfgs:  # as train_poyo: model init, optimizer, state from the cell's seed
+        model = poyo.POYOReadout(tc.model, nnx.Rngs(tc.seed))
+        tx = make_optimizer(tc.lr, weight_decay=tc.weight_decay, warmup_steps=tc.warmup_steps,
+                            total_steps=tc.total_steps)
+        states.append(TrainState.create(model, tx, tc.seed))
+    prog = engine.CellProgram(make_train_step(poyo.poyo_mse_loss),
+                              lambda shared, pc: {**_take(shared, pc["idx"]), "target": pc["target"],
+                                                  "target_mask": pc["target_mask"]},
+                              _poyo_eval_sse, mesh)
+    padded, K = engine.pad_cells(states, prog.n_devices)
+    Kp = len(padded)
+    pad = lambda xs: list(xs) + [xs[0]] * (Kp - len(xs))
+    state = prog.put_cells(engine.stack(padded))
+    best = jax.tree.map(jnp.copy, state)  # the step donates ``state``
+    stop = engine.EarlyStopping(Kp, t0.patience)
+    active = np.array([True] * K + [False] * (Kp - K))
+    # validation: the shared tokens are the same val windows for every cell (val sampler seed 1); targets per cell
+    val_shared = [{k: vb[k] for k in TOKEN_KEYS} for vb in data[0].val_batches]
+    val_cell = [{"target": np.stack(pad([d.val_batches[i]["target"] for d in data])),
+                 "target_mask": np.stack(pad([d.val_batches[i]["target_mask"] for d in data]))}
+                for i in range(len(val_shared))]
+    samplers = pad([d.sampler for d in data])
+    scales = pad([d.scale for d in data])
+    full = _full_sampler(store, poyo_batch_size(cfg), token_len or samplers[0].token_len)
+    for s in range(t0.total_steps):
+        if not active.any():
+            break
+        idx = [sp.indices(s) for sp in samplers]
+        rows = [sp.data.rows[i] for sp, i in zip(samplers, idx)]
+        u, gather = _union(rows)
+        fidx = np.searchsorted(full.data.rows, u)
+        shared = full.tokens(fidx)
+        arr = store.bins(u, ("action", "eval_mask"))
+        per_cell = {"idx": gather,
+                    "target": np.stack([(arr["action"][g] / sc)[:, None, :].astype(np.float32)
+                                        for g, sc in zip(gather, scales)]),
+                    "target_mask": np.stack([arr["eval_mask"][g][:, None] for g in gather])}
+        state, _ = prog.step(state, shared, per_cell, active)
+        done = s + 1
+        if t0.eval_every and done % t0.eval_every == 0:
+            tot, n = np.zeros(Kp), np.zeros(Kp)
+            for vs, vc in zip(val_shared, val_cell):
+                a, b = jax.device_get(prog.evaluate(state, vs, vc))
+                tot, n = tot + np.asarray(a, np.float64), n + np.asarray(b, np.float64)
+            vals = [float(t) / max(float(c), 1.0) for t, c in zip(tot, n)]
+            better = stop.update(vals, done, active)
+            best = prog.select(better, state, best)
+            active = active & ~stop.stopped
+    any_eval = [b is not None for b in stop.best]
+    final = prog.select(np.array([not e for e in any_eval]), state, best)  # no evaluation: the final state
+    return final, data
+
+
+def _full_sampler(store, bs, token_len):
+    from brainvla_jax.data.samples import StoreSampler
+
+    return StoreSampler(store, "train", bs, require_instruction=False, buckets=(token_len,))
+
+
+def poyo_plan(store, cfg, cell) -> tuple:
+    """What makes two POYO cells one program beyond the config: their step budget."""
+    from brainvla_jax.data.samples import StoreSampler
+
+    bs = poyo_batch_size(cfg)
+    n = len(StoreSampler(store, "train", bs, require_instruction=False, fraction=cell.fraction))
+    spe = max(1, n // bs)
+    if cfg.baseline_steps_per_epoch is not None:
+        spe = min(spe, cfg.baseline_steps_per_epoch)
+    return (cfg.poyo_steps,) if cfg.poyo_steps is not None else (cfg.baseline_epochs * spe, spe)
+
+
+def poyo_decode(store, eps: np.ndarray, forward, scales: np.ndarray, chunk: int = 256) -> list[dict]:
+    """Decode the bins of the test episodes ``eps`` for K cells at once (``_poyo_predict``'s tokenization).
+
+    forward(tokens) -> float32 [K, b, Q, D] (last query read); scales [K, D]. Returns per cell
+    ``{session: float32 [T, D]}`` (NaN outside the decoded bins)."""
+    from brainvla_jax.data import windows
+
+    K, D = scales.shape
+    out = [dict() for _ in range(K)]
+    sess = sorted({store.episode(int(k))["session"] for k in eps})
+    starts, stops = store.column("episodes", "start_bin"), store.column("episodes", "stop_bin")
+    for s in sess:
+        sp = store.session_spikes(s)
+        T = len(sp.bin_end)
+        mine = [int(k) for k in eps if store.episode(int(k))["session"] == s]
+        bins = np.concatenate([np.arange(starts[k], stops[k]) for k in mine])
+        L = windows.bucket_length(windows.max_window_spikes(sp.spike_times, sp.bin_end[bins]) + 2 * store.n_units)
+        res = np.full((K, T, D), np.nan, np.float32)
+        for lo in range(0, len(bins), chunk):
+            bb = bins[lo:lo + chunk]
+            tb = windows.tokenize_windows(sp.spike_times, sp.spike_units, store.n_units, sp.bin_end[bb], min_len=L,
+                                          buckets=(L,))
+            n = len(bb)
+            pad = lambda x: np.concatenate([x, np.repeat(x[-1:], chunk - n, 0)]) if n < chunk else x
+            y = np.asarray(forward({k: pad(getattr(tb, k)) for k in TOKEN_KEYS}))[:, :n, -1, :]
+            res[:, bb] = y * scales[:, None, :]
+        for c in range(K):
+            out[c][s] = res[c]
+    return out
+
+
+def poyo_forward(states, mesh):
+    """forward(tokens) -> float32 [K, b, Q, D] of every stacked POYO state (vmapped, jitted once)."""
+    _, repl = _shardings(mesh)
+    fwd = jax.jit(lambda st, tok: jax.vmap(lambda s: s.model()(*(tok[k] for k in TOKEN_KEYS)))(st))
+    return lambda tok: fwd(states, jax.device_put(tok, repl))
+
+
+def _shardings(mesh):
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    return NamedSharding(mesh, P("cells")), NamedSharding(mesh, P())
+
+
+# ------------------------------------------------------------------------------------------------------------
+# LSTM
+
+
+def lstm_config(cfg):
+    """The LSTM baseline's config from a PipelineConfig (``pipeline.run_baselines``'s rule)."""
+    from brainvla_jax.baselines import lstm
+
+    return lstm.LSTMConfig(hidden=cfg.lstm_hidden, max_epochs=cfg.baseline_epochs, patience=cfg.baseline_patience,
+                           steps_per_epoch=None if cfg.baseline_steps_per_epoch is None
+                           else min(50, cfg.baseline_steps_per_epoch))
+
+
+def fraction_mask(arrays: dict, starts: np.ndarray, stops: np.ndarray, fraction: float) -> np.ndarray:
+    """The training mask of one session restricted to its first ``fraction`` of episodes (at least one)."""
+    if fraction >= 1:
+        return arrays["mask"]
+    eps = np.sort(np.asarray(arrays["episodes"]))
+    keep = np.zeros_like(arrays["mask"])
+    for k in eps[: max(1, int(round(fraction * len(eps))))]:
+        keep[int(starts[k]):int(stops[k])] = True
+    return arrays["mask"] & keep
+
+
+@dataclasses.dataclass
+class LSTMData:
+    train: dict          # {session: (counts, velocity, mask)} of the full training split
+    val: list            # [(counts, velocity, mask)]
+    starts: np.ndarray
+    stops: np.ndarray
+    arrays: dict
+
+    def train_sessions(self, fraction: float) -> list[tuple]:
+        return [(c, v, fraction_mask(self.arrays[s], self.starts, self.stops, fraction))
+                for s, (c, v, _) in self.train.items()]
+
+
+def lstm_data(store) -> LSTMData:
+    from brainvla_jax import pipeline
+
+    names = pipeline.sessions_of(store, "train") + pipeline.sessions_of(store, "val")
+    arrays = {s: pipeline.session_arrays(store, s) for s in names}
+    tr = {s: (arrays[s]["counts"], arrays[s]["velocity"], arrays[s]["mask"]) for s in pipeline.sessions_of(store, "train")}
+    va = [(arrays[s]["counts"], arrays[s]["velocity"], arrays[s]["mask"]) for s in pipeline.sessions_of(store, "val")]
+    return LSTMData(tr, va, store.column("episodes", "start_bin"), store.column("episodes", "stop_bin"), arrays)
+
+
+def lstm_fit_sequential(data: LSTMData, cfg, fraction: float, seed: int):
+    """One cell through the single-model trainer :func:`baselines.lstm.train_lstm` -> LSTMState."""
+    from brainvla_jax.baselines import lstm
+
+    st, _ = lstm.train_lstm(data.train_sessions(fraction), data.val, lstm_config(cfg), seed=seed, progress=False)
+    return st
+
+
+class _Order:
+    """A cell's sample order: the epoch permutations of ``train_lstm`` (seeded numpy generator, refilled
+    when fewer than B rows are left)."""
+
+    def __init__(self, rows: np.ndarray, seed: int, B: int):
+        self.rng = np.random.default_rng(seed)
+        self.rows, self.B = rows, B
+        self.perm, self.pos = self.rng.permutation(rows), 0
+
+    def next(self) -> np.ndarray:
+        if self.pos + self.B > self.perm.size:
+            self.perm, self.pos = self.rng.permutation(self.rows), 0
+        out = self.perm[self.pos:self.pos + self.B]
+        self.pos += self.B
+        return out
+
+
+def lstm_plan(data: LSTMData, cfg, cell) -> tuple:
+    """What makes two LSTM cells one program beyond the config: batch size and steps per epoch."""
+    from brainvla_jax.baselines import lstm
+
+    lc = lstm_config(cfg)
+    _, _, r = lstm._prepare(data.train_sessions(cell.fraction), lc.window_bins, "train")
+    B = min(lc.batch_size, r.size)
+    return B, lc.steps_per_epoch or max(1, r.size // B)
+
+
+def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None):
+    """Train K LSTM cells (equal config but for fraction/seed, equal ``lstm_plan``) in one vmapped program.
+
+    Returns (stacked best params [Kp...], graphdef, y_mean [Kp, D] float32, y_scale [Kp] float32); Kp ≥ K
+    (padding cells last).
+    """
+    import optax
+    from flax import nnx
+
+    from brainvla_jax.baselines import lstm
+
+    lc = lstm_config(cfg)
+    W = lc.window_bins
+    prepared = [lstm._prepare(data.train_sessions(c.fraction), W, "train") for c in cells]
+    Zva, Yva, rva = lstm._prepare(data.val, W, "val")
+    Ztr = prepared[0][0]  # the z-scored counts do not depend on the mask: one shared array
+    stats, params0 = [], []
+    for (Z, Y, r), c in zip(prepared, cells):
+        yv = Y[r]
+        y_mean = yv.mean(0)
+        y_scale = np.float32(max(math.sqrt(float(yv.var(0).mean())), 1e-8))
+        stats.append((y_mean, y_scale, (Y - y_mean) / y_scale, (Yva - y_mean) / y_scale))
+        model = lstm.LSTMDecoder(Z.shape[1], Y.shape[1], lc.hidden, lc.layers, nnx.Rngs(c.seed))
+        graphdef, p = nnx.split(model)
+        params0.append(p)
+    tx = optax.chain(optax.clip_by_global_norm(lc.grad_clip), optax.adamw(lc.lr, weight_decay=lc.weight_decay))
+
+    def mse(p, Z, Y, rows, weight):
+        # the LSTM baseline's objective: per-sample mean squared error over dims, weighted mean over samples
+        pred = nnx.merge(graphdef, p)(lstm._windows(Z, rows, W))
+        err = ((pred - Y[rows]) ** 2).mean(-1)
+        return (err * weight).sum() / jnp.maximum(weight.sum(), 1.0)
+
+    def step_fn(st, b):
+        p, o = st
+        loss, g = jax.value_and_grad(mse)(p, b["Z"], b["Y"], b["rows"], jnp.ones(b["rows"].shape[0]))
+        upd, o = tx.update(g, o, p)
+        return (optax.apply_updates(p, upd), o), loss
+
+    def eval_fn(st, shared, pc):
+        return mse(st[0], shared["Z"], pc["Y"], shared["rows"], shared["w"]) * shared["w"].sum()
+
+    prog = engine.CellProgram(step_fn, lambda shared, pc: {"Z": shared["Z"], "Y": pc["Y"], "rows": pc["rows"]},
+                              eval_fn, mesh)
+    padded, K = engine.pad_cells([(p, tx.init(p)) for p in params0], prog.n_devices)
+    Kp = len(padded)
+    pad = lambda xs: list(xs) + [xs[0]] * (Kp - len(xs))
+    state = prog.put_cells(engine.stack(padded))
+    best = jax.tree.map(jnp.copy, state[0])
+    Ytr_n = prog.put_cells(np.stack(pad([s[2] for s in stats])).astype(np.float32))
+    Yva_n = prog.put_cells(np.stack(pad([s[3] for s in stats])).astype(np.float32))
+    Z_d = prog.put_shared(jnp.asarray(Ztr))
+    Zva_d = prog.put_shared(jnp.asarray(Zva))
+    plans = {lstm_plan(data, cfg, c) for c in cells}
+    if len(plans) != 1:
+        raise ValueError("lstm_fit_group: the cells' batch sizes / steps per epoch differ; group them by lstm_plan.")
+    B, n_steps = plans.pop()
+    orders = pad([_Order(r, c.seed, B) for (_, _, r), c in zip(prepared, cells)])
+    E = min(lc.eval_batch, rva.size)
+    n_chunks = -(-rva.size // E)
+    va_rows = np.resize(rva, n_chunks * E).reshape(n_chunks, E)
+    va_w = (np.arange(n_chunks * E) < rva.size).astype(np.float32).reshape(n_chunks, E)
+    best_val = [float("inf")] * Kp
+    bad = [0] * Kp
+    active = np.array([True] * K + [False] * (Kp - K))
+    for epoch in range(lc.max_epochs):
+        if not active.any():
+            break
+        for _ in range(n_steps):
+            rows = np.stack([o.next() for o in orders]).astype(np.int32)
+            state, _ = prog.step(state, {"Z": Z_d}, {"Y": Ytr_n, "rows": rows}, active)
+        tot = np.zeros(Kp)
+        for i in range(n_chunks):  # as train_lstm: float chunk sums accumulated on the host
+            v = np.asarray(jax.device_get(prog.evaluate(state, {"Z": Zva_d, "rows": va_rows[i], "w": va_w[i]},
+                                                        {"Y": Yva_n})))
+            tot = tot + np.array([float(x) for x in v])
+        better = np.zeros(Kp, bool)
+        for c in range(Kp):
+            if not active[c]:
+                continue
+            vl = tot[c] / rva.size
+            if vl < best_val[c] - lc.min_delta:
+                best_val[c], bad[c], better[c] = vl, 0, True
+            else:
+                bad[c] += 1
+        best = prog.select(better, state[0], best)
+        active = active & ~np.array([b >= lc.patience for b in bad])
+    y_mean = np.stack(pad([s[0] for s in stats])).astype(np.float32)
+    y_scale = np.array(pad([s[1] for s in stats]), np.float32)
+    return best, graphdef, y_mean, y_scale
+
+
+def lstm_decode(store, eps, graphdef, params, y_mean, y_scale, W: int, eval_batch: int, mesh) -> list[dict]:
+    """``predict_lstm`` for K stacked parameter sets at once: per cell {session: float32 [T, D]}."""
+    from flax import nnx
+
+    from brainvla_jax import pipeline
+    from brainvla_jax.baselines import lstm
+    from brainvla_jax.baselines.wiener import zscore_stats
+
+    _, repl = _shardings(mesh)
+    fwd = jax.jit(jax.vmap(lambda p, Z, rows: nnx.merge(graphdef, p)(lstm._windows(Z, rows, W)),
+                           in_axes=(0, None, None)))
+    K = y_mean.shape[0]
+    out = [dict() for _ in range(K)]
+    for s in sorted({store.episode(int(k))["session"] for k in eps}):
+        c = np.asarray(pipeline.session_arrays(store, s)["counts"], np.float64)
+        mu, sd = zscore_stats(c)
+        Z = np.concatenate([np.zeros((W - 1, c.shape[1])), (c - mu) / sd]).astype(np.float32)
+        T = c.shape[0]
+        E = min(eval_batch, max(T, 1))
+        n_chunks = -(-T // E)
+        rows = np.minimum(np.arange(n_chunks * E), max(T - 1, 0)).astype(np.int32) + W - 1
+        Zd = jax.device_put(Z, repl)
+        ys = [np.asarray(fwd(params, Zd, jax.device_put(rows[i * E:(i + 1) * E], repl))) for i in range(n_chunks)]
+        y = np.concatenate(ys, axis=1)[:, :T]
+        for k in range(K):
+            out[k][s] = (y[k] * y_scale[k] + y_mean[k]).astype(np.float32)
+    return out
