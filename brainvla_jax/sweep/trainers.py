@@ -178,8 +178,11 @@ def _poyo_eval_sse(state, shared, per_cell):
     return jnp.sum(err * m), jnp.sum(m)
 
 
-def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None = None):
+def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None = None, make_model=None):
     """Train K POYO cells (equal config but for fraction/seed, equal budget) in one vmapped program.
+
+    make_model(POYOConfig, nnx.Rngs) -> module with POYOReadout's call signature (default POYOReadout; the
+    ``mlp`` variant passes its decoder): the loss is ``poyo_mse_loss`` on the same batches either way.
 
     Returns (stacked final-best states, [POYOData per cell]); ``stacked`` holds the cell axis first (padding
     cells beyond ``len(cells)`` included).
@@ -196,7 +199,7 @@ def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None
     t0 = tcfgs[0]
     states = []
     for tc in tcfgs:  # as train_poyo: model init, optimizer, state from the cell's seed
-        model = poyo.POYOReadout(tc.model, nnx.Rngs(tc.seed))
+        model = (make_model or poyo.POYOReadout)(tc.model, nnx.Rngs(tc.seed))
         tx = make_optimizer(tc.lr, weight_decay=tc.weight_decay, warmup_steps=tc.warmup_steps,
                             total_steps=tc.total_steps)
         states.append(TrainState.create(model, tx, tc.seed))
@@ -449,7 +452,9 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None):
     if len(plans) != 1:
         raise ValueError("lstm_fit_group: the cells' batch sizes / steps per epoch differ; group them by lstm_plan.")
     B, n_steps = plans.pop()
-    orders = pad([_Order(r, c.seed, B) for (_, _, r), c in zip(prepared, cells)])
+    # one generator per cell (padding cells get their own: a shared stateful order would skip cell 0's rows)
+    orders = [_Order(r, c.seed, B) for (_, _, r), c in zip(prepared, cells)]
+    orders += [_Order(prepared[0][2], cells[0].seed, B) for _ in range(Kp - K)]
     E = min(lc.eval_batch, rva.size)
     n_chunks = -(-rva.size // E)
     va_rows = np.resize(rva, n_chunks * E).reshape(n_chunks, E)

@@ -1,0 +1,248 @@
+"""Sweeps (issue 14): the spec, K cells in one vmapped program = the same cells one by one through the
+single-model trainers, caching, the tidy table, and two jax.distributed processes = one process."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from brainvla_jax.sweep import Sweep, read_table, run_sweep, trainers
+from brainvla_jax.sweep import engine
+
+# debug budgets: every cell trains a few steps with two evaluations (early stopping and best-state logic run)
+POYO_FIXED = {"poyo_steps": 4, "poyo_eval_every": 2}
+LSTM_FIXED = {"baseline_epochs": 2, "baseline_steps_per_epoch": 2}
+
+
+def _sweep(store, variant, **kw):
+    fixed = POYO_FIXED if variant == "poyo" else LSTM_FIXED
+    return Sweep(store=str(store), dataset="m2", preset="debug-d2",
+                 axes={"variant": [variant], "fraction": [0.5, 1.0], "seed": [0, 1]}, fixed=fixed, **kw)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the spec
+
+
+def test_spec_validates_with_did_you_mean(tmp_path):
+    with pytest.raises(ValueError, match="Did you mean 'lstm_hidden'"):
+        Sweep(store="x.h5", dataset="m2", preset="debug-d2", axes={"lstm_hiden": [8, 16]})
+    with pytest.raises(ValueError, match="Did you mean 'poyo'"):
+        Sweep(store="x.h5", dataset="m2", preset="debug-d2", axes={"variant": ["poyyo"]})
+    with pytest.raises(ValueError, match=r"fraction must be a number in \(0, 1\]"):
+        Sweep(store="x.h5", dataset="m2", preset="debug-d2", axes={"fraction": [0.0]})
+    with pytest.raises(ValueError, match="preset 'debug' is for dataset 'h1'"):
+        Sweep(store="x.h5", dataset="m2", preset="debug")
+    with pytest.raises(ValueError, match="invalid PipelineConfig"):
+        Sweep(store="x.h5", dataset="m2", preset="debug-d2", axes={"stage_c_batch": [0]})
+    p = tmp_path / "s.toml"
+    p.write_text('store = "m2.h5"\ndataset = "m2"\npreset = "debug-d2"\nmax_epochs = 3\n')
+    with pytest.raises(ValueError, match="unknown sweep spec key 'max_epochs'"):
+        Sweep.from_toml(p)
+
+
+def test_toml_cells_and_ids(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text(textwrap.dedent("""
+        store = "m2.h5"
+        dataset = "m2"
+        preset = "debug-d2"
+        [axes]
+        variant = ["poyo", "lstm"]
+        lstm_hidden = [8, 16]
+        seed = [0, 1]
+        [fixed]
+        poyo_steps = 3
+    """))
+    s = Sweep.from_toml(p)
+    assert s.store == str(tmp_path / "m2.h5")  # relative to the spec's folder
+    cells = s.cells({"content_sha256": "abc"})
+    assert len(cells) == 8 and cells[0].axes == {"variant": "poyo", "lstm_hidden": 8, "seed": 0}
+    assert all(c.config.poyo_steps == 3 for c in cells)
+    assert [c.config.lstm_hidden for c in cells[:4]] == [8, 8, 16, 16]
+    assert len({c.id for c in cells}) == 8
+    # the id is the resolved config's hash: same cell -> same id; another value, data or fixed field -> another
+    again = Sweep.from_toml(p).cells({"content_sha256": "abc"})
+    assert [c.id for c in again] == [c.id for c in cells]
+    other_data = s.cells({"content_sha256": "xyz"})
+    assert not {c.id for c in other_data} & {c.id for c in cells}
+    changed = Sweep.from_dict({**_toml(p), "fixed": {"poyo_steps": 4}}, base_dir=tmp_path).cells({"content_sha256": "abc"})
+    assert not {c.id for c in changed} & {c.id for c in cells}
+
+
+def _toml(p):
+    import tomllib
+
+    return tomllib.loads(p.read_text())
+
+
+# ------------------------------------------------------------------------------------------------------------
+# THE KEY TEST: vmapped K cells == the same cells one by one through the existing single-model trainer
+
+
+@pytest.fixture(scope="module")
+def m2_store(debug_stores):
+    from brainvla_jax.data.episodes import EpisodeStore
+
+    st = EpisodeStore(debug_stores["m2"])
+    yield st
+    st.close()
+
+
+def test_vmapped_poyo_equals_sequential_train_poyo(m2_store):
+    """4 cells (2 fractions x 2 seeds) sharded over the test session's 8 CPU devices (padded to 8) against
+    baselines.poyo.train_poyo per cell. Sharing one PRNG key/initialisation across cells, applying one cell's
+    samples or target scale to all, or losing a cell's early-stopping best state makes it fail."""
+    cells = _sweep(m2_store.path, "poyo").cells({})
+    cfg = cells[0].config
+    L = trainers.poyo_token_len(m2_store, cfg)
+    states, data = trainers.poyo_fit_group(m2_store, cfg, cells, token_len=L)
+    vb = data[0].val_batches[0]
+    tok = [vb[k] for k in trainers.TOKEN_KEYS]
+    outs = []
+    for i, c in enumerate(cells):
+        ref, ref_data = trainers.poyo_fit_sequential(m2_store, cfg, c.fraction, c.seed, token_len=L)
+        np.testing.assert_array_equal(ref_data.scale, data[i].scale)
+        a = np.asarray(ref(*tok))
+        b = np.asarray(engine.unstack(states, i).model()(*tok))
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * np.abs(a).max())
+        outs.append(a)
+    # the cells really differ (so sharing a key or a batch across cells could not pass by accident)
+    assert min(np.abs(outs[i] - outs[j]).max() for i in range(4) for j in range(i)) > 1e-3
+
+
+def test_vmapped_lstm_equals_sequential_train_lstm(m2_store):
+    from brainvla_jax.baselines import lstm
+
+    cells = _sweep(m2_store.path, "lstm").cells({})
+    cfg = cells[0].config
+    d = trainers.lstm_data(m2_store)
+    params, graphdef, ym, ys = trainers.lstm_fit_group(d, cfg, cells)
+    counts = d.val[0][0]
+    outs = []
+    for i, c in enumerate(cells):
+        ref = trainers.lstm_fit_sequential(d, cfg, c.fraction, c.seed)
+        got = lstm.LSTMState(params=engine.unstack(params, i), y_mean=ym[i], y_scale=ys[i], graphdef=graphdef,
+                             cfg=ref.cfg)
+        a, b = lstm.predict_lstm(ref, counts), lstm.predict_lstm(got, counts)
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * np.abs(a).max())
+        np.testing.assert_allclose(ys[i], np.asarray(ref.y_scale), rtol=1e-6)
+        outs.append(a)
+    assert min(np.abs(outs[i] - outs[j]).max() for i in range(4) for j in range(i)) > 1e-6
+
+
+def test_vmapped_decode_equals_predict_lstm(m2_store):
+    """The sweep's K-at-once test decoding equals baselines.lstm.predict_lstm per cell."""
+    from brainvla_jax.baselines import lstm
+
+    cells = _sweep(m2_store.path, "lstm").cells({})[:2]
+    cfg = cells[0].config
+    d = trainers.lstm_data(m2_store)
+    params, graphdef, ym, ys = trainers.lstm_fit_group(d, cfg, cells)
+    eps = trainers.test_episodes(m2_store, cfg)
+    lc = trainers.lstm_config(cfg)
+    preds = trainers.lstm_decode(m2_store, eps, graphdef, params, ym, ys, lc.window_bins, lc.eval_batch,
+                                 engine.cell_mesh())
+    from brainvla_jax import pipeline
+
+    for i in range(2):
+        st = lstm.LSTMState(params=engine.unstack(params, i), y_mean=ym[i], y_scale=ys[i], graphdef=graphdef, cfg=lc)
+        for s, p in preds[i].items():
+            ref = lstm.predict_lstm(st, pipeline.session_arrays(m2_store, s)["counts"])
+            np.testing.assert_allclose(p, ref, rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# run_sweep: the table, caching, recomputation of changed cells
+
+
+def test_run_sweep_table_cache_and_changed_cell(m2_store, tmp_path, monkeypatch):
+    from brainvla_jax.sweep import run as run_mod
+
+    sw = Sweep(store=str(m2_store.path), dataset="m2", preset="debug-d2",
+               axes={"variant": ["lstm"], "lstm_hidden": [8, 16], "seed": [0, 1]}, fixed=LSTM_FIXED)
+    out = tmp_path / "sw"
+    rows = run_sweep(sw, out, quiet=True)
+    cells = sw.cells({"dataset": "m2", "content_sha256": m2_store.content_id})
+    from brainvla_jax import pipeline
+
+    sessions = pipeline.sessions_of(m2_store, "test")
+    assert len(rows) == len(cells) * len(sessions)
+    table = read_table(out / "table.csv")
+    assert [r["cell_id"] for r in table] == [r["cell_id"] for r in rows]
+    assert set(table[0]) >= {"cell_id", "variant", "lstm_hidden", "seed", "fraction", "session", "r2", "sr"}
+    assert all(np.isfinite(r["r2"]) and 0 <= r["sr"] <= 1 for r in table)
+    assert {r["session"] for r in table} == set(sessions)
+    assert (out / "r2_vs_lstm_hidden.png").exists()
+    # re-run: every cell cached, nothing trains, same table
+    trained = []
+    real = run_mod.run_group_jax
+    monkeypatch.setattr(run_mod, "run_group_jax", lambda store, cells, *a, **k: trained.append(
+        [c.id for c in cells]) or real(store, cells, *a, **k))
+    assert run_sweep(sw, out, quiet=True) == rows and trained == []
+    # one changed axis value: exactly the two new cells train; the others are reused
+    sw2 = Sweep(store=str(m2_store.path), dataset="m2", preset="debug-d2",
+                axes={"variant": ["lstm"], "lstm_hidden": [8, 12], "seed": [0, 1]}, fixed=LSTM_FIXED)
+    rows2 = run_sweep(sw2, out, quiet=True)
+    assert len(trained) == 1 and len(trained[0]) == 2
+    assert [r for r in rows2 if r["lstm_hidden"] == 8] == [r for r in rows if r["lstm_hidden"] == 8]
+    # a cache file of another config under a cell's id is never used (recomputed instead)
+    c0 = sw2.cells({"dataset": "m2", "content_sha256": m2_store.content_id})[0]
+    f = out / "cells" / c0.id / "result.json"
+    rec = json.loads(f.read_text())
+    rec["key"]["seed"] = 99
+    rec["rows"][0]["r2"] = 123.0
+    f.write_text(json.dumps(rec))
+    rows3 = run_sweep(sw2, out, quiet=True)
+    assert len(trained) == 2 and trained[1] == [c0.id]
+    assert all(r["r2"] != 123.0 for r in rows3)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# two jax.distributed CPU processes = one process
+
+
+_WORKER = textwrap.dedent("""
+    import os, sys, json
+    import jax
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2, process_id=int(sys.argv[2]))
+    from brainvla_jax.sweep import Sweep, run_sweep
+    spec = json.loads(sys.argv[3])
+    rows = run_sweep(Sweep(**spec), sys.argv[4], quiet=True, plot=False)
+    print("ROWS", len(rows), jax.process_index(), len(jax.local_devices()), flush=True)
+    jax.distributed.shutdown()
+""")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_single_process_table(m2_store, tmp_path):
+    spec = dict(store=str(m2_store.path), dataset="m2", preset="debug-d2",
+                axes={"variant": ["lstm"], "seed": [0, 1, 2]}, fixed=dict(LSTM_FIXED, lstm_hidden=8))
+    single = run_sweep(Sweep(**spec), tmp_path / "one", quiet=True, plot=False)
+    addr = f"127.0.0.1:{_free_port()}"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    procs = [subprocess.Popen([sys.executable, "-c", _WORKER, addr, str(i), json.dumps(spec), str(tmp_path / "two")],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    logs = [p.communicate(timeout=240)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), logs
+    assert all(f"ROWS {len(single)} {i} 2" in log for i, log in enumerate(logs)), logs
+    two = read_table(tmp_path / "two" / "table.csv")
+    one = read_table(tmp_path / "one" / "table.csv")
+    assert [r["cell_id"] for r in two] == [r["cell_id"] for r in one]
+    for a, b in zip(one, two):
+        assert a.keys() == b.keys()
+        np.testing.assert_allclose(b["r2"], a["r2"], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(b["sr"], a["sr"], atol=1e-9)
