@@ -236,6 +236,15 @@ def baselines(store: Path = typer.Option(..., help="episode store (.h5)"),
 
 
 @app.command()
+def sweep(spec: Path = typer.Option(..., help="sweep spec (.toml; docs/sweeps.md)"),
+          out: Path = typer.Option(..., help="sweep folder: cached cells, table.csv (+ .parquet), plots")):
+    """A grid over variant / data fraction / seed / config fields: K cells per vmapped program, one table."""
+    from brainvla_jax.sweep import cli_main
+
+    cli_main(spec, out)
+
+
+@app.command()
 def quickstart(out: Path = typer.Option(Path("runs/quickstart"), help="output folder"),
                preset: str = typer.Option("tiny", help="tiny (D1 + D2) | debug (seconds; for tests)"),
                datasets: str = typer.Option("h1,m2", help="comma-separated: h1, m2"),

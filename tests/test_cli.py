@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from brainvla_jax.cli import app
 
-COMMANDS = ["synth", "build", "render", "train-policy", "train-encoder", "rollout", "baselines", "quickstart"]
+COMMANDS = ["synth", "build", "render", "train-policy", "train-encoder", "rollout", "baselines", "quickstart", "sweep"]
 
 
 @pytest.mark.parametrize("cmd", COMMANDS)

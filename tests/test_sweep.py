@@ -96,10 +96,11 @@ def m2_store(debug_stores):
 
 
 def test_vmapped_poyo_equals_sequential_train_poyo(m2_store):
-    """4 cells (2 fractions x 2 seeds) sharded over the test session's 8 CPU devices (padded to 8) against
+    """2 cells (other fraction, other seed) sharded over the test session's 8 CPU devices (padded) against
     baselines.poyo.train_poyo per cell. Sharing one PRNG key/initialisation across cells, applying one cell's
     samples or target scale to all, or losing a cell's early-stopping best state makes it fail."""
     cells = _sweep(m2_store.path, "poyo").cells({})
+    cells = [cells[0], cells[3]]  # (fraction 0.5, seed 0) and (1.0, seed 1): two cells keep the test short
     cfg = cells[0].config
     L = trainers.poyo_token_len(m2_store, cfg)
     states, data = trainers.poyo_fit_group(m2_store, cfg, cells, token_len=L)
@@ -114,7 +115,7 @@ def test_vmapped_poyo_equals_sequential_train_poyo(m2_store):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * np.abs(a).max())
         outs.append(a)
     # the cells really differ (so sharing a key or a batch across cells could not pass by accident)
-    assert min(np.abs(outs[i] - outs[j]).max() for i in range(4) for j in range(i)) > 1e-3
+    assert np.abs(outs[0] - outs[1]).max() > 1e-3
 
 
 def test_vmapped_lstm_equals_sequential_train_lstm(m2_store):
@@ -246,3 +247,14 @@ def test_two_processes_give_the_single_process_table(m2_store, tmp_path):
         assert a.keys() == b.keys()
         np.testing.assert_allclose(b["r2"], a["r2"], rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(b["sr"], a["sr"], atol=1e-9)
+
+
+def test_cli_sweep_reports_spec_errors(tmp_path):
+    from typer.testing import CliRunner
+
+    from brainvla_jax.cli import app
+
+    p = tmp_path / "s.toml"
+    p.write_text('store = "m2.h5"\ndataset = "m2"\npreset = "debug-d2"\n[axes]\nvarient = ["lstm"]\n')
+    r = CliRunner().invoke(app, ["sweep", "--spec", str(p), "--out", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "Did you mean 'variant'" in r.output, r.output

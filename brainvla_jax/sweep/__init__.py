@@ -5,7 +5,7 @@ tidy table plus a plot (docs/sweeps.md).
 >>> from brainvla_jax.sweep import Sweep, run_sweep
 """
 
-from brainvla_jax.sweep.run import read_table, register_runner, run_sweep
+from brainvla_jax.sweep.run import cli_main, read_table, register_runner, run_sweep
 from brainvla_jax.sweep.spec import VARIANTS, Cell, Sweep
 
-__all__ = ["Cell", "Sweep", "VARIANTS", "read_table", "register_runner", "run_sweep"]
+__all__ = ["Cell", "Sweep", "VARIANTS", "cli_main", "read_table", "register_runner", "run_sweep"]

@@ -296,3 +296,10 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, quiet: bool = False, plot
             except Exception as exc:  # plots never lose the numbers
                 print(f"warning: sweep plot failed: {exc}", file=sys.stderr)
     return rows
+
+
+def cli_main(spec: str | os.PathLike, out: str | os.PathLike) -> None:
+    """``brainvla sweep --spec S --out DIR``: run the spec, print where the table is."""
+    sw = Sweep.from_toml(spec)
+    rows = run_sweep(sw, out)
+    print(f"{len(rows)} rows -> {Path(out) / 'table.csv'}")

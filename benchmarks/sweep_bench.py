@@ -1,0 +1,87 @@
+"""Vmapped vs sequential training of K POYO cells (the spike encoder, velocity objective), same steps.
+
+For each K: the K cells (seeds 0..K-1, same config) trained once as one vmapped, sharded program
+(``sweep.trainers.poyo_fit_group``) and once one after another through the single-model trainer
+(``baselines.poyo.train_poyo``, what running K separate jobs does). Wall times include each arm's
+compilation and host-side batching (the real data path: ``StoreSampler`` token windows of a debug store).
+Device-agnostic (the default JAX backend; several local devices shard the cell axis); JSON out.
+
+    python benchmarks/sweep_bench.py --ks 1,4,8 --steps 30 --json /tmp/sweep_bench.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+
+def _store(path: str | None) -> str:
+    if path:
+        return path
+    from brainvla_jax import pipeline
+    from brainvla_jax.data import synthetic
+
+    root = Path(tempfile.mkdtemp(prefix="sweep_bench_"))
+    synthetic.write_synthetic(root / "data", preset="debug", datasets=("m2",), progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return str(pipeline.build_store(root / "data", "m2", root / "m2.h5", progress=False))
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ks", default="1,4,8", help="comma-separated numbers of cells")
+    ap.add_argument("--steps", type=int, default=30, help="training steps per cell (one evaluation at the end)")
+    ap.add_argument("--preset", default="debug-d2", help="pipeline preset (its encoder preset sizes the model)")
+    ap.add_argument("--store", default=None, help="episode store (default: a fresh synthetic debug M2 store)")
+    ap.add_argument("--json", default=None, help="write the results here")
+    a = ap.parse_args(argv)
+    import jax
+
+    from brainvla_jax.config import get_pipeline
+    from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.sweep import Sweep, trainers
+
+    store_path = _store(a.store)
+    store = EpisodeStore(store_path)
+    base = get_pipeline(a.preset)
+    fixed = {"poyo_steps": a.steps, "poyo_eval_every": a.steps}
+    L = trainers.poyo_token_len(store, dataclasses.replace(base, **fixed))
+    res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
+           "n_devices": len(jax.local_devices()), "steps": a.steps, "preset": a.preset,
+           "load_average": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "runs": []}
+    for K in [int(k) for k in a.ks.split(",")]:
+        sw = Sweep(store=store_path, dataset=store.dataset, preset=a.preset,
+                   axes={"variant": ["poyo"], "seed": list(range(K))}, fixed=fixed)
+        cells = sw.cells({})
+        cfg = cells[0].config
+        t0 = time.perf_counter()
+        st, _ = trainers.poyo_fit_group(store, cfg, cells, token_len=L)
+        jax.block_until_ready(st)
+        t_vm = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for c in cells:
+            m, _ = trainers.poyo_fit_sequential(store, cfg, c.fraction, c.seed, token_len=L)
+            jax.block_until_ready(jax.tree.leaves(m))
+        t_seq = time.perf_counter() - t0
+        row = dict(K=K, vmapped_s=round(t_vm, 2), sequential_s=round(t_seq, 2), speedup=round(t_seq / t_vm, 2),
+                   vmapped_cell_steps_per_s=round(K * a.steps / t_vm, 2),
+                   sequential_cell_steps_per_s=round(K * a.steps / t_seq, 2))
+        res["runs"].append(row)
+        print(f"K={K:3d}  vmapped {t_vm:7.1f} s  sequential {t_seq:7.1f} s  speed-up x{t_seq / t_vm:.2f}", flush=True)
+    res["load_average_end"] = os.getloadavg()
+    store.close()
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    print(json.dumps(res))
+    return res
+
+
+if __name__ == "__main__":
+    main()
