@@ -56,6 +56,13 @@ def main(argv=None) -> dict:
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
            "n_devices": len(jax.local_devices()), "steps": a.steps, "preset": a.preset,
            "load_average": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "runs": []}
+    # untimed warm-up of both arms (one cell, one step): imports, samplers and first-use costs are not
+    # billed to whichever arm happens to run first
+    warm = dataclasses.replace(base, poyo_steps=1, poyo_eval_every=1)
+    wc = Sweep(store=store_path, dataset=store.dataset, preset=a.preset, axes={"seed": [0]},
+               fixed={"poyo_steps": 1, "poyo_eval_every": 1}).cells({})
+    trainers.poyo_fit_group(store, warm, wc, token_len=L)
+    trainers.poyo_fit_sequential(store, warm, 1.0, 0, token_len=L)
     for K in [int(k) for k in a.ks.split(",")]:
         sw = Sweep(store=store_path, dataset=store.dataset, preset=a.preset,
                    axes={"variant": ["poyo"], "seed": list(range(K))}, fixed=fixed)
