@@ -218,7 +218,7 @@ def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None
                 for i in range(len(val_shared))]
     samplers = pad([d.sampler for d in data])
     scales = pad([d.scale for d in data])
-    full = _full_sampler(store, poyo_batch_size(cfg), token_len or samplers[0].token_len)
+    full = _full_sampler(store, cfg.poyo_batch_size, token_len or samplers[0].token_len)
     for s in range(t0.total_steps):
         if not active.any():
             break
