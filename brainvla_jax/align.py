@@ -88,6 +88,29 @@ def multi_positive_contrastive_loss(
     return 0.5 * (_multi_positive_ce(logits, pos) + _multi_positive_ce(logits.T, pos.T))
 
 
+def whiten_targets(t: jax.Array, rel_eps: float = 1e-4) -> jax.Array:
+    """(ours, tiny presets) ZCA-whiten a table of N language targets ``[N, D] -> [N, D]`` over its rows.
+
+    Centre the rows, then rescale every principal direction of the table to the same variance (directions
+    with singular value below ``rel_eps`` × the largest are dropped). For a table of full rank N−1 (after
+    centring) the result is an equiangular simplex — every pair of rows has cosine −1/(N−1) — rotated into the
+    table's own span: it keeps which instruction is which and discards how close the table put them. Rows that
+    were identical stay identical (whitening cannot separate them).
+
+    Why: a random tiny VLA's instruction vectors share most of their words, so they sit in a narrow cone
+    (nearest-other cosine 0.98 for D2's 17 instructions); at the initial logit scale 14.3 a *perfect* encoder
+    then gets almost no more alignment signal than a poor one (docs/method.md). The pretrained 4096-d
+    Llama table of the ``paper-*`` presets is not whitened.
+    """
+    t = jnp.asarray(t, jnp.float32)
+    if t.ndim != 2 or t.shape[0] < 2:
+        raise ValueError(f"whiten_targets: expected a table [N >= 2, D], got shape {t.shape}.")
+    x = t - jnp.mean(t, axis=0, keepdims=True)
+    u, s, vt = jnp.linalg.svd(x, full_matrices=False)
+    keep = (s > rel_eps * s[0]).astype(jnp.float32)
+    return (u * keep[None]) @ vt * jnp.sqrt(jnp.float32(t.shape[0]))
+
+
 class LogitScale(nnx.Module):
     """The learnable alpha of the alignment loss (``log_scale``), initialised to log(1/0.07)."""
 

@@ -128,3 +128,75 @@ def test_shape_errors():
         multi_positive_contrastive_loss(z, z, jnp.zeros(3, jnp.int32), 1.0)
     with pytest.raises(ValueError, match=r"\[B, M, D\]"):
         mean_over_latents(z)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the alignment objective learns: align-only training of the debug spike encoder reaches high retrieval when the
+# neural activity determines the instruction (issue 11)
+
+def _spike_batch(rng, ids, n_units, n_spikes=32):
+    """Token arrays of 1-s windows whose spikes come mostly (80 %) from units 4k..4k+3 for instruction k."""
+    from brainvla_jax.encoder import END, SPIKE, START
+
+    b = len(ids)
+    su = np.where(rng.random((b, n_spikes)) < 0.8, 4 * ids[:, None] + rng.integers(0, 4, (b, n_spikes)),
+                  rng.integers(0, n_units, (b, n_spikes)))
+    unit = np.concatenate([np.broadcast_to(np.repeat(np.arange(n_units), 2), (b, 2 * n_units)), su], 1)
+    typ = np.concatenate([np.broadcast_to(np.tile([START, END], n_units), (b, 2 * n_units)),
+                          np.full((b, n_spikes), SPIKE)], 1)
+    t = np.concatenate([np.broadcast_to(np.tile([0.0, 1.0], n_units), (b, 2 * n_units)),
+                        np.sort(rng.random((b, n_spikes)), 1)], 1)
+    return dict(unit=jnp.asarray(unit, jnp.int32), time=jnp.asarray(t, jnp.float32),
+                type=jnp.asarray(typ, jnp.int32), mask=jnp.ones(unit.shape, bool))
+
+
+def _align_only_retrieval(table, steps=80, n_ids=4, batch=16, seed=0):
+    """Train the debug encoder on L_align alone against ``table`` [n_ids, out_dim]; top-1 retrieval (cosine
+    against the table, as ``pipeline.instruction_retrieval``) on 128 fresh samples."""
+    from flax import nnx
+
+    from brainvla_jax.encoder import SpikeEncoder, encoder_config
+    from brainvla_jax.train import EncoderTrainModel, TrainState, make_encoder_step, make_optimizer
+
+    cfg = encoder_config("debug")
+    state = TrainState.create(EncoderTrainModel(SpikeEncoder(cfg, nnx.Rngs(seed))), make_optimizer(3e-3), seed)
+    step = jax.jit(make_encoder_step("align"))
+    table = jnp.asarray(table, jnp.float32)
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        ids = rng.integers(0, n_ids, batch)  # many duplicates per batch: the multi-positive case
+        state, _ = step(state, dict(_spike_batch(rng, ids, cfg.n_units), instruction_ids=jnp.asarray(ids, jnp.int32),
+                                    z_lang=table[ids]))
+    ids = rng.integers(0, n_ids, 128)
+    tk = _spike_batch(rng, ids, cfg.n_units)
+    z = np.asarray(mean_over_latents(state.model().encoder(tk["unit"], tk["time"], tk["type"], tk["mask"])))
+    t = np.asarray(table)
+    sim = (z / np.linalg.norm(z, axis=1, keepdims=True)) @ (t / np.linalg.norm(t, axis=1, keepdims=True)).T
+    return float(np.mean(np.argmax(sim, 1) == ids))
+
+
+def test_align_only_objective_reaches_high_retrieval():
+    """Fails if the positives (same id), the direction of the logits or the logit scale are broken: chance is
+    0.25, a correct loss gets ≥ 0.9 within 80 steps."""
+    table = np.random.default_rng(123).standard_normal((4, 16))
+    assert _align_only_retrieval(table) >= 0.9
+
+
+def test_whiten_targets_separates_a_narrow_cone_and_keeps_duplicates():
+    """A table like the tiny VLA's (one shared direction + small per-instruction parts: pairwise cosine ≈ 0.98)
+    becomes an equiangular simplex (cosine −1/(N−1)); identical rows stay identical."""
+    from brainvla_jax.align import whiten_targets
+
+    r = np.random.default_rng(0)
+    n, d = 6, 16
+    t = 5.0 * r.standard_normal(d) + 0.5 * r.standard_normal((n, d))
+    tn = t / np.linalg.norm(t, axis=1, keepdims=True)
+    assert (tn @ tn.T)[~np.eye(n, dtype=bool)].min() > 0.9
+    w = np.asarray(whiten_targets(jnp.asarray(t)))
+    wn = w / np.linalg.norm(w, axis=1, keepdims=True)
+    np.testing.assert_allclose(wn @ wn.T, np.where(np.eye(n, dtype=bool), 1.0, -1.0 / (n - 1)), atol=1e-4)
+    dup = np.concatenate([t, t[:1]])
+    wd = np.asarray(whiten_targets(jnp.asarray(dup)))
+    np.testing.assert_allclose(wd[0], wd[-1], atol=1e-4)
+    with pytest.raises(ValueError, match="expected a table"):
+        whiten_targets(jnp.ones((1, d)))

@@ -392,3 +392,27 @@ def test_torch_policy_infer_instruction_and_neural(tiny, tok):
         pol.infer(Observation(image=obs.image, proprio=raw_p, instruction_ids=jnp.array([0, 5])))
     lt = pol.language_targets()
     assert isinstance(lt, jax.Array) and lt.shape == (2, 64)
+
+
+def test_d2_opposite_pairs_are_identical_token_means_but_distinct_contextual_targets(tiny, tok):
+    """Issue 11: D2's "opposite" instructions come in pairs with the same bag of tokens ("flex the index ... and
+    extend the MRS ..." / "extend the index ... and flex the MRS ..."), so the paper's token-embedding mean makes
+    them identical targets; the tiny presets' contextual targets (order-sensitive) tell them apart, and
+    whitening makes all 17 equiangular."""
+    from brainvla_jax.data.instructions import D2_INSTRUCTIONS
+
+    strs = list(D2_INSTRUCTIONS)
+    pairs = [(i, j) for i in range(len(strs)) for j in range(i + 1, len(strs))
+             if sorted(strs[i].split()) == sorted(strs[j].split())]
+    assert len(pairs) == 2
+    e = tiny.language_embeddings(tok, strs)
+    c = tiny.contextual_language_embeddings(tok, strs)
+    for i, j in pairs:
+        torch.testing.assert_close(e[i], e[j], rtol=0, atol=1e-6)
+        assert (c[i] - c[j]).norm() > 1e-3 * c[i].norm()
+    pol = TorchVLAPolicy(tiny, tok, STATS, instructions=strs)
+    w = np.asarray(pol.language_targets(target="contextual_whitened"))
+    wn = w / np.linalg.norm(w, axis=1, keepdims=True)
+    np.testing.assert_allclose(wn @ wn.T, np.where(np.eye(17, dtype=bool), 1.0, -1.0 / 16), atol=1e-3)
+    with pytest.raises(ValueError, match="target must be"):
+        pol.language_targets(target="tokens")

@@ -263,6 +263,29 @@ class OFTPolicyModel(nn.Module):
         e = F.embedding(x, table).float()
         return (e * m[..., None]).sum(1) / m.sum(1, keepdim=True)
 
+    @torch.no_grad()
+    def contextual_language_embeddings(self, tok: PromptTokenizer, instructions: Sequence[str]) -> torch.Tensor:
+        """(ours, tiny presets) Masked mean of the frozen LLM's last hidden states over each instruction's tokens
+        -> float32 [N, D].
+
+        Each lowercased instruction is run alone through the decoder as ``BOS + instruction tokens`` (no image, no
+        proprio); the mean is over the instruction's positions. Unlike the token-embedding mean of
+        :meth:`language_embeddings` it depends on word order: D2's two "opposite" pairs ("flex the index ... and
+        extend the MRS ..." vs "extend the index ... and flex the MRS ...") are the same bag of tokens, so their
+        token-embedding means are identical and no encoder can retrieve one from the other.
+        """
+        ids = [tok.encode(s.lower(), add_bos=False) for s in instructions]
+        if any(len(i) == 0 for i in ids):
+            raise ValueError("contextual_language_embeddings: an instruction tokenised to nothing; pass non-empty "
+                             "strings.")
+        table = self.backbone.embed_tokens.weight
+        out = []
+        for i in ids:  # one at a time: no padding, so nothing to mask inside the decoder
+            x = torch.tensor([[tok.bos_id] + list(i)], dtype=torch.long, device=table.device)
+            h = self.backbone.decoder_hidden(F.embedding(x, table), None)
+            out.append(h[0, 1:].float().mean(0))
+        return torch.stack(out)
+
 
 def build_policy(cfg: VLAConfig, *, device="cpu", dtype: torch.dtype | None = None, seed: int | None = 0
                  ) -> OFTPolicyModel:

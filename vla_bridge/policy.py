@@ -249,9 +249,24 @@ class TorchVLAPolicy:
         return loss.detach(), dz
 
     # alignment targets -----------------------------------------------------------------------------------------
-    def language_targets(self, instructions: Sequence[str] | None = None):
-        """JAX float32 [N, D]: masked-mean token embeddings of the instructions (default: the whole table)."""
+    def language_targets(self, instructions: Sequence[str] | None = None,
+                         target: Literal["token_mean", "contextual_whitened"] = "token_mean"):
+        """JAX float32 [N, D]: the alignment targets of the instructions (default: the whole table).
+
+        ``"token_mean"`` (the paper): masked-mean frozen token embeddings. ``"contextual_whitened"`` (ours, tiny
+        presets): masked-mean last hidden states of the frozen LLM (order-sensitive), ZCA-whitened over the
+        instructions passed (``brainvla_jax.align.whiten_targets``) — pass the dataset's whole table, so training
+        and retrieval see the same targets. docs/method.md "Why retrieval was low" has the measurements.
+        """
         strs = list(instructions) if instructions is not None else list(self.instructions or ())
         if not strs:
             raise ValueError("language_targets: no instructions (pass them or construct with instructions=).")
-        return torch_to_jax(self.model.language_embeddings(self.tokenizer, strs).contiguous())
+        if target == "token_mean":
+            return torch_to_jax(self.model.language_embeddings(self.tokenizer, strs).contiguous())
+        if target == "contextual_whitened":
+            from brainvla_jax.align import whiten_targets
+
+            return whiten_targets(torch_to_jax(
+                self.model.contextual_language_embeddings(self.tokenizer, strs).contiguous()))
+        raise ValueError(f"language_targets: target must be 'token_mean' (the paper) or 'contextual_whitened' "
+                         f"(tiny presets), got {target!r}.")
