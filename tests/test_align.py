@@ -151,8 +151,9 @@ def _spike_batch(rng, ids, n_units, n_spikes=32):
 
 
 def _align_only_retrieval(table, steps=80, n_ids=4, batch=16, seed=0):
-    """Train the debug encoder on L_align alone against ``table`` [n_ids, out_dim]; top-1 retrieval (cosine
-    against the table, as ``pipeline.instruction_retrieval``) on 128 fresh samples."""
+    """Train the debug encoder on L_align alone against ``table`` [n_ids, out_dim]; returns (top-1 retrieval
+    (cosine against the table, as ``pipeline.instruction_retrieval``) on 128 fresh samples, mean alignment loss
+    of the last 10 steps)."""
     from flax import nnx
 
     from brainvla_jax.encoder import SpikeEncoder, encoder_config
@@ -163,23 +164,29 @@ def _align_only_retrieval(table, steps=80, n_ids=4, batch=16, seed=0):
     step = jax.jit(make_encoder_step("align"))
     table = jnp.asarray(table, jnp.float32)
     rng = np.random.default_rng(seed)
+    losses = []
     for _ in range(steps):
         ids = rng.integers(0, n_ids, batch)  # many duplicates per batch: the multi-positive case
-        state, _ = step(state, dict(_spike_batch(rng, ids, cfg.n_units), instruction_ids=jnp.asarray(ids, jnp.int32),
+        state, m = step(state, dict(_spike_batch(rng, ids, cfg.n_units), instruction_ids=jnp.asarray(ids, jnp.int32),
                                     z_lang=table[ids]))
+        losses.append(float(m["align_loss"]))
     ids = rng.integers(0, n_ids, 128)
     tk = _spike_batch(rng, ids, cfg.n_units)
     z = np.asarray(mean_over_latents(state.model().encoder(tk["unit"], tk["time"], tk["type"], tk["mask"])))
     t = np.asarray(table)
     sim = (z / np.linalg.norm(z, axis=1, keepdims=True)) @ (t / np.linalg.norm(t, axis=1, keepdims=True)).T
-    return float(np.mean(np.argmax(sim, 1) == ids))
+    return float(np.mean(np.argmax(sim, 1) == ids)), float(np.mean(losses[-10:]))
 
 
 def test_align_only_objective_reaches_high_retrieval():
-    """Fails if the positives (same id), the direction of the logits or the logit scale are broken: chance is
-    0.25, a correct loss gets ≥ 0.9 within 80 steps."""
+    """Fails if the positives (same id) or the sign of the logits are broken (retrieval; chance 0.25, a correct
+    loss gets ≥ 0.9 within 80 steps), or the logit scale (an inverted temperature, 0.07 instead of 1/0.07, still
+    ranks correctly but leaves the loss at ≈ log B: the loss must approach its multi-positive floor)."""
     table = np.random.default_rng(123).standard_normal((4, 16))
-    assert _align_only_retrieval(table) >= 0.9
+    top1, loss = _align_only_retrieval(table)
+    assert top1 >= 0.9
+    # floor: mean log(#positives) ≈ log(16 / 4) = 1.39 for a perfect encoder; uniform logits give log 16 = 2.77
+    assert loss < 2.0, loss
 
 
 def test_whiten_targets_separates_a_narrow_cone_and_keeps_duplicates():
