@@ -21,7 +21,9 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.slow  # ~1-2 min on a free core (stage B 2 steps, stage C 2 steps, 3 baselines x 2)
+# ~2-3 min on a free core (stage B 2 steps, stage C 2 steps, 3 baselines x 2); 8+ min on a loaded 2-core machine,
+# hence a timeout above the suite's 600 s
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 LOCK = Path(__file__).parent / "data" / "behaviour_lock.json"
 RTOL, ATOL = 1e-6, 1e-9
