@@ -6,7 +6,7 @@ Output directory::
     DIR/sweep.json              the spec and the cells (id, axes) of the last run
     DIR/cells/<id>/result.json  one finished cell: {"key": <its full fingerprint>, "rows": [per test session]}
     DIR/table.csv (+ .parquet)  one row per cell x test session: cell_id, every axis, session, r2, sr, n_bins
-    DIR/<metric>_vs_<axis>.png  the plot (:func:`brainvla_jax.sweep.plots.plot_sweep`)
+    DIR/<metric>_vs_<axis>.png  the plot (:func:`brainvla_jax.report.plot_sweep`)
 
 Caching: a cell whose ``result.json`` holds its exact key is reused; any other cell (new, changed, or its file
 unreadable or of another key) is trained. The id is a hash of the key, so a changed config never overwrites or
@@ -289,10 +289,10 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, quiet: bool = False, plot
                            "sweep record")
         write_table(rows, out)
         if plot:
-            from brainvla_jax.sweep import plots
+            from brainvla_jax import report
 
             try:
-                plots.plot_sweep(rows, list(sweep.axes), out)
+                report.plot_sweep(rows, list(sweep.axes), out)
             except Exception as exc:  # plots never lose the numbers
                 print(f"warning: sweep plot failed: {exc}", file=sys.stderr)
     return rows
