@@ -44,8 +44,15 @@ app = typer.Typer(cls=_Group, add_completion=False, no_args_is_help=True,
 
 
 @app.callback()
-def _root(ctx: typer.Context, debug: bool = typer.Option(False, "--debug", help="show tracebacks of errors")):
+def _root(ctx: typer.Context, debug: bool = typer.Option(False, "--debug", help="show tracebacks of errors"),
+          logger: str = typer.Option(None, "--logger", help="training loggers beside the CSV log, comma-separated: "
+                                     "auto (TensorBoard if installed; the default), tensorboard, wandb, none")):
     ctx.meta["brainvla_debug"] = debug
+    if logger is not None:
+        from brainvla_jax.train import loggers
+
+        loggers.requested(logger)  # unknown names fail here, with a "did you mean"
+        os.environ[loggers.ENV] = logger  # read by every training loop of this process
 
 
 class Dataset(str, enum.Enum):

@@ -94,6 +94,12 @@ class PipelineConfig:
     poyo_steps: int | None = None
     poyo_eval_every: int = 100
     lstm_hidden: int = 256
+    # z-scoring statistics of the non-transductive baselines' inputs (docs/baselines.md "Normalisation"):
+    # "train" (causal, default): pooled statistics of the training sessions, fitted and decoded with them;
+    # "calibration": each test session's first baseline_calib_bins bins (an unlabelled calibration block;
+    # causal after it); "session": the old whole-test-session statistics — non-causal, labelled so in reports
+    baseline_norm: Literal["train", "calibration", "session"] = "train"
+    baseline_calib_bins: int = 500  # 10 s of 20 ms bins (ours)
     # POYO baseline minibatch (None: min(32, stage_c_batch), which is the paper's 32 on the paper presets);
     # an explicit field instead of the old ``cfg.name.startswith("paper")`` test (read it via poyo_batch_size)
     poyo_batch: int | None = None
@@ -113,7 +119,10 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.stage_b_loss must be 'l1' or 'mse', got {self.stage_b_loss!r}")
         if self.stage_b_backbone not in ("lora", "full"):
             raise ValueError(f"PipelineConfig.stage_b_backbone must be 'lora' or 'full', got {self.stage_b_backbone!r}")
-        for f_ in ("stage_b_steps", "stage_b_batch", "stage_c_steps", "stage_c_batch", "rollout_batch"):
+        if self.baseline_norm not in ("train", "calibration", "session"):
+            raise ValueError(f"PipelineConfig.baseline_norm must be 'train', 'calibration' or 'session', got "
+                             f"{self.baseline_norm!r}")
+        for f_ in ("baseline_calib_bins", "stage_b_steps", "stage_b_batch", "stage_c_steps", "stage_c_batch", "rollout_batch"):
             if getattr(self, f_) < 1:
                 raise ValueError(f"PipelineConfig.{f_} must be ≥ 1, got {getattr(self, f_)}")
 

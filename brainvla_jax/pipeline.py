@@ -58,6 +58,8 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     md, csv = evaluate.write_table(rows, out, "table1", title="Table 1 on the embedded default (synthetic FALCON, tiny VLA)")
     evaluate.save_json(dict(rows=rows, timings=timings, preset=preset), out / "report.json")
     report.plot_table1(rows, out / "table1.png")
+    report.loss_curves({ds: out / ds for ds in datasets}, out / "loss_curves.png",
+                       title="training curves (baselines, stage B, stage C)")
     print(md.read_text())
     print(f"[quickstart] total {timings['total']:.0f} s; outputs in {out}")
     return rows

@@ -284,3 +284,76 @@ def plot_table1(rows: list[dict], path: Path):
     fig.tight_layout()
     outputs.save_figure(fig, path, dpi=120)
     plt.close(fig)
+
+
+def _read_log(path: Path) -> dict[str, np.ndarray]:
+    """Numeric columns of a training CSV log ({column: float array}, empty cells NaN; 'time' dropped)."""
+    import csv
+
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    cols: dict[str, np.ndarray] = {}
+    for k in (rows[0].keys() if rows else ()):
+        if k in ("time", "seconds", "samples_per_s", "lr"):
+            continue
+        vals = []
+        for r in rows:
+            try:
+                vals.append(float(r[k]) if r[k] not in ("", None) else np.nan)
+            except ValueError:
+                break  # a text column
+        else:
+            cols[k] = np.asarray(vals)
+    return cols
+
+
+def loss_curves(run_dirs, path: Path, title: str = "") -> Path | None:
+    """Train / validation curves of the runs in ``run_dirs`` (a folder or {label: folder}) from their CSV logs.
+
+    Every ``log.csv`` found in a folder or below it (stage B, stage C, POYO, the binned baselines, ...) is one
+    panel: its ``loss`` (train) and ``val_*`` columns against ``step``, plus the columns of an ``eval.csv``
+    beside it (stage B's evaluations). Writes ``path`` and returns it; None (nothing written) without logs.
+    """
+    if isinstance(run_dirs, (str, Path)):
+        run_dirs = {"": Path(run_dirs)}
+    logs = []
+    for lab, d in run_dirs.items():
+        d = Path(d)
+        if d.is_dir():
+            for p in sorted(d.rglob("log.csv")):
+                rel = p.parent.relative_to(d).as_posix()
+                logs.append(("/".join(x for x in (lab, "" if rel == "." else rel) if x) or p.parent.name, p))
+    panels = []
+    for name, p in logs:
+        cols = _read_log(p)
+        curves = {k: v for k, v in cols.items() if k != "step" and (k == "loss" or k.startswith("val_"))}
+        ev = p.parent / "eval.csv"
+        if ev.is_file():
+            ecols = _read_log(ev)
+            curves.update({f"eval {k}": (ecols["step"], v) for k, v in ecols.items() if k != "step"})
+        if "step" in cols and curves:
+            panels.append((name, cols["step"], curves))
+    if not panels:
+        return None
+    plt = pyplot()
+    n = len(panels)
+    ncol = min(3, n)
+    fig, axs = plt.subplots(-(-n // ncol), ncol, figsize=(4.2 * ncol, 2.8 * -(-n // ncol)), squeeze=False)
+    for ax, (name, step, curves) in zip(axs.flat, panels):
+        for k, v in curves.items():
+            x, y = v if isinstance(v, tuple) else (step, v)
+            ok = np.isfinite(y)
+            if ok.any():
+                ax.plot(x[ok], y[ok], marker="." if ok.sum() < 30 else None, label=k, lw=1)
+        ax.set_title(name, fontsize=8)
+        ax.set_xlabel("step", fontsize=7)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6)
+    for ax in list(axs.flat)[n:]:
+        ax.axis("off")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    outputs.save_figure(fig, path, dpi=110)
+    plt.close(fig)
+    return Path(path)

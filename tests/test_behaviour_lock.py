@@ -24,6 +24,8 @@ import pytest
 pytestmark = pytest.mark.slow  # ~1-2 min on a free core (stage B 2 steps, stage C 2 steps, 3 baselines x 2)
 
 LOCK = Path(__file__).parent / "data" / "behaviour_lock.json"
+#: the baseline numbers of the lock as recorded before ``baseline_norm`` (whole-test-session z-scoring, issue 15)
+SESSION_LOCK = Path(__file__).parent / "data" / "behaviour_lock_session_norm.json"
 RTOL, ATOL = 1e-6, 1e-9
 #: columns / keys that are wall-clock measurements, not results of the method
 _TIMING = ("seconds", "samples_per_s", "train_seconds", "time", "elapsed")
@@ -60,13 +62,28 @@ def _csv_numbers(path: Path, prefix: str, out: dict):
 
 def _folder_numbers(folder: Path, prefix: str, out: dict):
     """Every number of the tables and JSON results a stage wrote into ``folder`` (not its checkpoints, nor
-    ``run.json``: the run directory's fingerprint of the config, bookkeeping of the training loop)."""
+    ``run.json`` and ``record.json``: the run directory's fingerprint of the config and its run record,
+    bookkeeping of the training loop)."""
     for p in sorted(Path(folder).glob("*.json")):
-        if p.name == "run.json":
+        if p.name in ("run.json", "record.json"):
             continue
         _numbers(json.loads(p.read_text()), f"{prefix}/{p.name}", out)
     for p in sorted(Path(folder).glob("*.csv")):
         _csv_numbers(p, f"{prefix}/{p.name}", out)
+
+
+def baseline_numbers(stores: dict, work: Path, out: dict, **overrides) -> dict:
+    """The debug baselines stage on D1 and D2 (``overrides`` of the PipelineConfig, e.g. baseline_norm)."""
+    from brainvla_jax.config import get_pipeline
+    from brainvla_jax.stages import baselines as baselines_stage
+
+    for ds, preset in (("h1", "debug"), ("m2", "debug-d2")):
+        cfg = dataclasses.replace(get_pipeline(preset), max_test_episodes=2, **overrides)
+        rows = baselines_stage.run_baselines(cfg, stores[ds], work / ds / "baselines", progress=False)
+        _numbers(rows, f"{ds}/baselines/rows", out)
+        _folder_numbers(work / ds / "baselines", f"{ds}/baselines", out)
+        _folder_numbers(work / ds / "baselines" / "poyo", f"{ds}/baselines/poyo", out)
+    return out
 
 
 def compute_numbers(stores: dict, work: Path) -> dict:
@@ -75,7 +92,6 @@ def compute_numbers(stores: dict, work: Path) -> dict:
     import torch
 
     from brainvla_jax.config import get_pipeline
-    from brainvla_jax.stages import baselines as baselines_stage
     from brainvla_jax.stages import cache
     from brainvla_jax.stages import encoder as encoder_stage
     from brainvla_jax.stages import policy as policy_stage
@@ -86,12 +102,7 @@ def compute_numbers(stores: dict, work: Path) -> dict:
     try:
         out: dict = {}
         work = Path(work)
-        for ds, preset in (("h1", "debug"), ("m2", "debug-d2")):
-            cfg = dataclasses.replace(get_pipeline(preset), max_test_episodes=2)
-            rows = baselines_stage.run_baselines(cfg, stores[ds], work / ds / "baselines", progress=False)
-            _numbers(rows, f"{ds}/baselines/rows", out)
-            _folder_numbers(work / ds / "baselines", f"{ds}/baselines", out)
-            _folder_numbers(work / ds / "baselines" / "poyo", f"{ds}/baselines/poyo", out)
+        baseline_numbers(stores, work, out)
 
         cfg = dataclasses.replace(get_pipeline("debug-d2"), max_test_episodes=2, rollout_batch=4)
         d = work / "m2"
@@ -140,5 +151,30 @@ def test_debug_stages_give_the_recorded_numbers(debug_stores, tmp_path):
     changed = [(k, want[k], got[k]) for k in sorted(set(want) & set(got)) if not _same(want[k], got[k])]
     assert not missing, f"{len(missing)} recorded numbers no longer produced, e.g. {missing[:5]}"
     assert not extra, f"{len(extra)} numbers not in the lock, e.g. {extra[:5]} (re-record only if intended)"
+    assert not changed, f"{len(changed)} of {len(want)} numbers changed, e.g. " + "; ".join(
+        f"{k}: recorded {a!r}, now {b!r}" for k, a, b in changed[:8])
+
+
+def test_session_norm_reproduces_the_numbers_before_causal_normalisation(debug_stores, tmp_path):
+    """baseline_norm="session" (the old whole-test-session z-scoring, labelled non-causal) gives the baseline
+    numbers recorded before the causal default existed."""
+    import torch
+
+    want = json.loads(SESSION_LOCK.read_text())["numbers"]
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        got = baseline_numbers(debug_stores, tmp_path, {}, baseline_norm="session")
+    finally:
+        torch.set_num_threads(prev)
+    assert set(got) == set(want), sorted(set(got) ^ set(want))[:5]
+    with open(tmp_path / "h1" / "baselines" / "baselines.csv", newline="") as f:
+        labels = [r["method"] for r in csv.DictReader(f)]
+    assert labels[:2] == ["Wiener filter (non-causal: test-session z-score)",
+                          "RNN (LSTM) (non-causal: test-session z-score)"] and labels[2] == "POYO", labels
+    rec = json.loads((tmp_path / "h1" / "baselines" / "record.json").read_text())  # the run record (item 6)
+    assert rec["config"]["config"]["baseline_norm"] == "session" and rec["command"]
+    assert (tmp_path / "h1" / "baselines" / "loss_curves.png").stat().st_size > 0  # LSTM and POYO logs
+    changed = [(k, want[k], got[k]) for k in sorted(want) if not _same(want[k], got[k])]
     assert not changed, f"{len(changed)} of {len(want)} numbers changed, e.g. " + "; ".join(
         f"{k}: recorded {a!r}, now {b!r}" for k, a, b in changed[:8])

@@ -75,7 +75,8 @@ def label(name: str) -> str:
 
 
 def train_and_decode(name: str, cfg, train: Sequence[dict], val: Sequence[dict], test: dict[str, dict],
-                     run_dir: str | Path | None = None, progress: bool = False) -> dict[str, np.ndarray]:
+                     run_dir: str | Path | None = None, progress: bool = False, train_stats=None,
+                     test_stats: dict | None = None) -> dict[str, np.ndarray]:
     """Train one binned baseline and decode the test sessions; {session: float32 [T, D] velocity}.
 
     Args:
@@ -88,6 +89,10 @@ def train_and_decode(name: str, cfg, train: Sequence[dict], val: Sequence[dict],
       test: {session: dict with ``counts`` and optional ``segments``} — only unlabelled data are used.
       run_dir: the CSV log of the training run goes to ``run_dir/log.csv``, those of per-session alignment runs
         to ``run_dir/align-<session>/log.csv``.
+      train_stats, test_stats: the z-scoring of the non-transductive NDT2/NDT3-style rows: one (mean, std) for
+        every training/validation session and {session: (mean, std)} for decoding (the causal protocol of
+        ``PipelineConfig.baseline_norm``); None: each session's own statistics. The transductive rows
+        (CycleGAN+WF, NoMAD, SPINT) always use the held-out session's own unlabelled activity, by design.
     """
     from brainvla_jax.baselines.binned import TrainBudget
 
@@ -122,9 +127,10 @@ def train_and_decode(name: str, cfg, train: Sequence[dict], val: Sequence[dict],
     if name == "ndt2":
         from brainvla_jax.baselines import ndt2 as m
 
-        dec, _ = m.train_ndt2(tr, va, size, budget.in_dir(run_dir, ""))
-        return {s: m.predict_ndt2(dec, a["counts"]) for s, a in test.items()}
+        dec, _ = m.train_ndt2(tr, va, size, budget.in_dir(run_dir, ""), stats=train_stats)
+        return {s: m.predict_ndt2(dec, a["counts"], stats=(test_stats or {}).get(s)) for s, a in test.items()}
     from brainvla_jax.baselines import ndt3 as m
 
-    dec, _ = m.train_ndt3(tr, va, size, budget.in_dir(run_dir, ""))
-    return {s: m.predict_ndt3(dec, a["counts"], segments=a.get("segments") or None) for s, a in test.items()}
+    dec, _ = m.train_ndt3(tr, va, size, budget.in_dir(run_dir, ""), stats=train_stats)
+    return {s: m.predict_ndt3(dec, a["counts"], segments=a.get("segments") or None, stats=(test_stats or {}).get(s))
+            for s, a in test.items()}

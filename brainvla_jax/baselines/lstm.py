@@ -107,11 +107,13 @@ class LSTMState:
     cfg: LSTMConfig = flax.struct.field(pytree_node=False)
 
 
-def _prepare(sessions: Sequence[tuple], W: int, name: str):
-    """Concatenate z-scored sessions with W−1 zero rows before each; return Z, Y and sample rows."""
+def _prepare(sessions: Sequence[tuple], W: int, name: str, stats=None):
+    """Concatenate z-scored sessions (each with its own statistics, or all with ``stats`` = (mean, std)) with
+    W−1 zero rows before each; return Z, Y and sample rows."""
     Zs, Ys, rows, off = [], [], [], 0
     for c, v, m in check_sessions(sessions, name):  # validated; m already excludes non-finite velocity
-        mu, sd = zscore_stats(c)
+        mu, sd = zscore_stats(c) if stats is None else (np.asarray(stats[0], np.float64),
+                                                        np.asarray(stats[1], np.float64))
         z = ((c - mu) / sd).astype(np.float32)
         Zs += [np.zeros((W - 1, c.shape[1]), np.float32), z]
         Ys += [np.zeros((W - 1, v.shape[1]), np.float32), np.nan_to_num(v)]
@@ -144,7 +146,7 @@ def _epoch_batches(rows: np.ndarray, B: int, seed: int):
 
 def train_lstm(train: Sequence[tuple], val: Sequence[tuple], cfg: LSTMConfig = LSTMConfig(), seed: int = 0,
                progress: bool = True, *, log_path: str | None = None, ckpt_dir: str | None = None,
-               resume: bool = False) -> tuple[LSTMState, dict]:
+               resume: bool = False, norm_stats=None) -> tuple[LSTMState, dict]:
     """Train the LSTM decoder with the one training loop (:func:`brainvla_jax.train.loop.fit`).
 
     Args:
@@ -152,6 +154,9 @@ def train_lstm(train: Sequence[tuple], val: Sequence[tuple], cfg: LSTMConfig = L
       cfg: :class:`LSTMConfig`. seed: init and shuffling seed. progress: a progress bar.
       log_path, ckpt_dir, resume: the loop's run-directory contract (CSV log; orbax checkpoints, one per epoch,
         with the best under ``ckpt_dir/best``; continue from the newest one).
+      norm_stats: (mean [N], std [N]) z-scoring every training and validation session (e.g.
+        ``wiener.pooled_stats`` of the training sessions: the causal protocol, decode with the same stats);
+        None: each session with its own statistics.
 
     Returns:
       (state, history) with history = {"train_loss": [per epoch], "val_loss": [per evaluation],
@@ -160,8 +165,8 @@ def train_lstm(train: Sequence[tuple], val: Sequence[tuple], cfg: LSTMConfig = L
     if not train or not val:
         raise ValueError("train and val must each hold at least one (counts, velocity, mask) session.")
     W = cfg.window_bins
-    Ztr, Ytr, rtr = _prepare(train, W, "train")
-    Zva, Yva, rva = _prepare(val, W, "val")
+    Ztr, Ytr, rtr = _prepare(train, W, "train", norm_stats)
+    Zva, Yva, rva = _prepare(val, W, "val", norm_stats)
     if Ztr.shape[1] != Zva.shape[1] or Ytr.shape[1] != Yva.shape[1]:
         raise ValueError(f"train and val differ in units/dims: train {Ztr.shape[1]}/{Ytr.shape[1]}, "
                          f"val {Zva.shape[1]}/{Yva.shape[1]}.")

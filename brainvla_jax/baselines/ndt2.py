@@ -127,7 +127,7 @@ class NDT2Decoder:
 
 
 def train_ndt2(train: Sequence[tuple], val: Sequence[tuple], cfg: NDT2Config | str = "paper",
-               budget: TrainBudget = TrainBudget()) -> tuple[NDT2Decoder, History]:
+               budget: TrainBudget = TrainBudget(), stats=None) -> tuple[NDT2Decoder, History]:
     """Train on the training sessions (context = session), early-stop on the validation sessions' MSE
     (unknown context, as the test sessions).
 
@@ -138,7 +138,9 @@ def train_ndt2(train: Sequence[tuple], val: Sequence[tuple], cfg: NDT2Config | s
     tr, va = binned.check_sessions(train, "train"), binned.check_sessions(val, "val")
     y_mean, y_scale = binned.target_scaling(tr)
     W = cfg.window_bins
-    dtr, dva = binned.prepare(tr, W, y_mean, y_scale), binned.prepare(va, W, y_mean, y_scale)
+    # stats: one (mean, std) for every session (the causal protocol); None: each session's own
+    dtr = binned.prepare(tr, W, y_mean, y_scale, None if stats is None else [stats] * len(tr))
+    dva = binned.prepare(va, W, y_mean, y_scale, None if stats is None else [stats] * len(va))
     model = NDT2(cfg, dtr.z.shape[1], dtr.y.shape[1], len(tr), nnx.Rngs(budget.seed))
     model, hist = binned.train(model, ndt2_loss, binned.batch_source(dtr, budget.batch_size, budget.seed),
                                binned.make_mse_eval(dva, _apply_last, budget), budget, dtr.rows.size, "ndt2")

@@ -202,7 +202,7 @@ class NDT3Decoder:
 
 
 def train_ndt3(train: Sequence[tuple], val: Sequence[tuple], cfg: NDT3Config | str = "paper",
-               budget: TrainBudget = TrainBudget()) -> tuple[NDT3Decoder, History]:
+               budget: TrainBudget = TrainBudget(), stats=None) -> tuple[NDT3Decoder, History]:
     """Train autoregressively (next-bin Poisson + behaviour MSE, previous-behaviour inputs = own stop-gradient
     predictions, see the module docstring); early-stop on the validation sessions' own-prediction streaming
     MSE."""
@@ -210,7 +210,9 @@ def train_ndt3(train: Sequence[tuple], val: Sequence[tuple], cfg: NDT3Config | s
     tr, va = binned.check_sessions(train, "train"), binned.check_sessions(val, "val")
     y_mean, y_scale = binned.target_scaling(tr)
     W = cfg.window_bins
-    dtr, dva = binned.prepare(tr, W, y_mean, y_scale), binned.prepare(va, W, y_mean, y_scale)
+    # stats: one (mean, std) for every session (the causal protocol); None: each session's own
+    dtr = binned.prepare(tr, W, y_mean, y_scale, None if stats is None else [stats] * len(tr))
+    dva = binned.prepare(va, W, y_mean, y_scale, None if stats is None else [stats] * len(va))
     D = dtr.y.shape[1]
     model = NDT3(cfg, dtr.z.shape[1], D, nnx.Rngs(budget.seed))
     model, hist = binned.train(model, ndt3_loss, binned.batch_source(dtr, budget.batch_size, budget.seed),

@@ -78,6 +78,19 @@ def zscore_stats(features) -> tuple[np.ndarray, np.ndarray]:
     return mu, np.where(sd < _STD_FLOOR, 1.0, sd)
 
 
+def pooled_stats(counts: Sequence, smooth_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`zscore_stats` of several sessions' (causally smoothed) counts pooled: the causal normalisation
+    statistics of the baselines (fixed before any test bin is seen; ``PipelineConfig.baseline_norm="train"``).
+
+    >>> mu, sd = pooled_stats([np.zeros((2, 1)), np.full((2, 1), 2.0)])
+    >>> float(mu[0]), float(sd[0])
+    (1.0, 1.0)
+    """
+    if len(counts) == 0:
+        raise ValueError("pooled_stats needs at least one [T, N] counts array; got none.")
+    return zscore_stats(np.concatenate([smooth_causal(np.asarray(c, np.float64), smooth_sigma) for c in counts]))
+
+
 def _check_session(i, item):
     if not isinstance(item, (tuple, list)) or len(item) not in (2, 3):
         raise ValueError(f"train[{i}] must be (counts [T, N], velocity [T, D]) or (counts, velocity, mask [T]).")
@@ -190,8 +203,7 @@ def fit_wiener(
     N, D = Ns.pop(), Ds.pop()
 
     smoothed = [smooth_causal(np.asarray(c, np.float64), smooth_sigma) for c, _, _ in sessions]
-    allx = np.concatenate(smoothed)
-    train_stats = zscore_stats(allx)
+    train_stats = zscore_stats(np.concatenate(smoothed))
     if zscore == "session":
         feats = [(x - m) / s for x, (m, s) in ((x, zscore_stats(x)) for x in smoothed)]
     elif zscore == "train":

@@ -76,9 +76,67 @@ def train_poyo(cfg, store=None, out=None, data=None, progress: bool = True) -> d
     return run_baselines(cfg, store, out, which=["poyo"], progress=progress)[0]
 
 
+#: Row-label suffix and JSON description of each ``PipelineConfig.baseline_norm`` (docs/baselines.md).
+NORM_LABELS = {"train": ("", "pooled training-session statistics (causal)"),
+               "calibration": (" (calibration z-score)",
+                               "statistics of each test session's first baseline_calib_bins bins (causal after them)"),
+               "session": (" (non-causal: test-session z-score)",
+                           "statistics of the whole test session (non-causal)")}
+#: The rows whose inputs ``baseline_norm`` normalises (POYO sees spike tokens; the transductive rows use the
+#: held-out session's own activity by design and say so in their labels).
+NORMALISED = ("wiener", "lstm", "ndt2", "ndt3")
+
+
+def norm_stats(cfg, train_counts, test_counts: dict) -> tuple:
+    """(training stats, {test session: stats}) of ``cfg.baseline_norm``; None where a session's own statistics
+    are used. "train": the training sessions' pooled statistics (``wiener.pooled_stats``, as the FALCON
+    decoders of ``brainvla_jax.streaming``) for training and decoding; "calibration": each session's own for
+    training, each test session's first ``cfg.baseline_calib_bins`` bins for decoding; "session": own, the old
+    non-causal protocol."""
+    from brainvla_jax.baselines.wiener import pooled_stats
+
+    if cfg.baseline_norm == "train":
+        st = pooled_stats(train_counts)
+        return st, {s: st for s in test_counts}
+    if cfg.baseline_norm == "calibration":
+        return None, {s: pooled_stats([c[:cfg.baseline_calib_bins]]) for s, c in test_counts.items()}
+    return None, {s: None for s in test_counts}
+
+
+def wiener_decode(cfg, train: list[dict], test_counts: dict) -> dict:
+    """Fit the Wiener filter on ``train`` (session dicts: counts, velocity, mask) and decode ``test_counts``
+    ({session: [T, N]}) with the normalisation of ``cfg.baseline_norm``; {session: float32 [T, D]}."""
+    from brainvla_jax.baselines import wiener
+
+    _, test_st = norm_stats(cfg, [a["counts"] for a in train], test_counts)
+    model = wiener.fit_wiener([(a["counts"], a["velocity"], a["mask"]) for a in train],
+                              zscore="train" if cfg.baseline_norm == "train" else "session")
+    return {s: np.asarray(wiener.predict_wiener(model, c, stats=test_st[s])) for s, c in test_counts.items()}
+
+
+def lstm_decode(cfg, train: list[dict], val: list[dict], test_counts: dict, progress: bool = True,
+                log_dir: Path | None = None) -> dict:
+    """Train the LSTM (early stopping on ``val``; CSV log ``log_dir/log.csv``) and decode ``test_counts`` with
+    the normalisation of ``cfg.baseline_norm`` (training and validation sessions z-scored as :func:`norm_stats`
+    says)."""
+    from brainvla_jax.baselines import lstm
+
+    train_st, test_st = norm_stats(cfg, [a["counts"] for a in train], test_counts)
+    lcfg = lstm.LSTMConfig(hidden=cfg.lstm_hidden, max_epochs=cfg.baseline_epochs, patience=cfg.baseline_patience,
+                           steps_per_epoch=None if cfg.baseline_steps_per_epoch is None
+                           else min(50, cfg.baseline_steps_per_epoch))
+    st, _ = lstm.train_lstm([(a["counts"], a["velocity"], a["mask"]) for a in train],
+                            [(a["counts"], a["velocity"], a["mask"]) for a in val], lcfg, progress=progress,
+                            norm_stats=train_st, log_path=None if log_dir is None else str(Path(log_dir) / "log.csv"))
+    return {s: lstm.predict_lstm(st, c, stats=test_st[s]) for s, c in test_counts.items()}
+
+
 def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progress: bool = True) -> list[dict]:
     """Train each baseline on the training split (early stopping on validation), decode the test sessions
-    causally, score R² and open-loop replay SR. Writes ``baselines.md/.csv/.json`` into ``out``."""
+    causally, score R² and open-loop replay SR. Writes ``baselines.md/.csv/.json`` into ``out``.
+
+    The inputs of the Wiener filter, LSTM, NDT2- and NDT3-style rows are z-scored as ``cfg.baseline_norm`` says
+    (:func:`norm_stats`); the "session" protocol's rows are labelled non-causal."""
     from brainvla_jax import evaluate
     from brainvla_jax.baselines import resolve_baselines
 
@@ -86,6 +144,10 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     store = EpisodeStore(store_path)
+    from brainvla_jax.train import rundir
+
+    rundir.write_record(out, rundir.fingerprint("baselines", config=cfg, which=which,
+                                                data=rundir.store_identity(store)))
     env = datasets.store_env(store)
     from brainvla_jax import rollout
 
@@ -96,25 +158,17 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
     va = [arrays[s] for s in sessions_of(store, "val")]
     test_sessions = sessions_of(store, "test")
     test_eps = limit_episodes(store, store.episode_ids("test"), cfg.max_test_episodes)
+    train_st, test_st = norm_stats(cfg, [a["counts"] for a in tr], {s: arrays[s]["counts"] for s in test_sessions})
+    suffix, norm_desc = NORM_LABELS[cfg.baseline_norm]
     results = []
     for name in which:
         t0 = time.time()
         if name == "wiener":
-            from brainvla_jax.baselines import wiener
-
-            model = wiener.fit_wiener([(a["counts"], a["velocity"], a["mask"]) for a in tr])
-            pred = {s: np.asarray(wiener.predict_wiener(model, arrays[s]["counts"])) for s in test_sessions}
+            pred = wiener_decode(cfg, tr, {s: arrays[s]["counts"] for s in test_sessions})
             label = "Wiener filter"
         elif name == "lstm":
-            from brainvla_jax.baselines import lstm
-
-            lcfg = lstm.LSTMConfig(hidden=cfg.lstm_hidden, max_epochs=cfg.baseline_epochs,
-                                   patience=cfg.baseline_patience,
-                                   steps_per_epoch=None if cfg.baseline_steps_per_epoch is None
-                                   else min(50, cfg.baseline_steps_per_epoch))
-            st, _ = lstm.train_lstm([(a["counts"], a["velocity"], a["mask"]) for a in tr],
-                                    [(a["counts"], a["velocity"], a["mask"]) for a in va], lcfg, progress=progress)
-            pred = {s: lstm.predict_lstm(st, arrays[s]["counts"]) for s in test_sessions}
+            pred = lstm_decode(cfg, tr, va, {s: arrays[s]["counts"] for s in test_sessions}, progress=progress,
+                               log_dir=out / "lstm")
             label = "RNN (LSTM)"
         elif name == "poyo":
             pred = _poyo_predict(cfg, store, test_sessions, out / "poyo", progress=progress)
@@ -126,8 +180,11 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
             pred = baselines.train_and_decode(name, cfg, [{**a, "segments": segs[s]} for s, a in zip(
                 sessions_of(store, "train"), tr)], [{**a, "segments": segs[s]} for s, a in zip(
                 sessions_of(store, "val"), va)], {s: {"counts": arrays[s]["counts"], "segments": segs[s]}
-                                                  for s in test_sessions}, out / name, progress=progress)
+                                                  for s in test_sessions}, out / name, progress=progress,
+                train_stats=train_st, test_stats=test_st)
             label = baselines.BASELINES[name].label
+        if name in NORMALISED:
+            label += suffix
         preds = []
         for k in test_eps:
             e = store.episode(int(k))
@@ -136,9 +193,18 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
         row = res.row()
         row["train_seconds"] = round(time.time() - t0, 1)
         results.append(row)
-        evaluate.save_json(res.to_json(), out / f"{name}.json")
+        evaluate.save_json({**res.to_json(), "normalisation": norm_desc if name in NORMALISED else
+                            ("held-out session's own activity (transductive)" if name in ("cyclegan", "nomad", "spint")
+                             else "none (spike tokens)")}, out / f"{name}.json")
     evaluate.write_table(results, out, "baselines", title=f"Baselines on {store.dataset} test sessions")
+    ds = store.dataset
     store.close()
+    try:
+        from brainvla_jax import report
+
+        report.loss_curves(out, out / "loss_curves.png", title=f"baseline training curves ({ds})")
+    except Exception as exc:  # plots never lose the numbers
+        print(f"warning: plotting the loss curves failed: {exc}")
     return results
 
 

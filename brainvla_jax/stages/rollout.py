@@ -11,7 +11,7 @@ import numpy as np
 
 from brainvla_jax import outputs
 from brainvla_jax.data.episodes import EpisodeStore
-from brainvla_jax.report import plot_report, save_videos
+from brainvla_jax.report import loss_curves, plot_report, save_videos
 from brainvla_jax import datasets, envs
 from brainvla_jax.stages.build import limit_episodes
 from brainvla_jax.stages.encoder import load_encoder
@@ -130,6 +130,8 @@ def rollout_report(cfg, store_path, policy_dir, encoder_dir, out, split="test", 
     outputs.write_json(out / "timing.json", dict(seconds=elapsed, episodes=len(eps) * len(mods)), "report")
     try:
         plot_report(store, full, results, out)
+        loss_curves({"stage B": policy_dir, **({"stage C": encoder_dir} if encoder_dir is not None else {})},
+                    out / "loss_curves.png", title=f"training curves ({store.dataset})")
         if videos:
             save_videos(store, results["full"] if "full" in results else next(iter(results.values())), out, videos,
                         env=env)

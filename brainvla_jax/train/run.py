@@ -24,10 +24,29 @@ import math
 import os
 import sys
 import time
+from pathlib import Path
 from typing import Any, Callable, Literal, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 from tqdm.auto import tqdm
+
+
+def _loggers():
+    """The sibling ``loggers`` module; loaded from its file where this module runs on its own (no package, so no
+    jax: tests/test_train.py's host trainer)."""
+    if __package__:
+        from brainvla_jax.train import loggers
+        return loggers
+    import importlib.util
+
+    name = "brainvla_train_loggers"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, os.path.join(os.path.dirname(__file__), "loggers.py"))
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
 
 HostStepFn = Callable[[Any, Any, int], tuple[Any, Mapping[str, Any]]]
 
@@ -309,7 +328,7 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
              snapshot: Callable[[Any], Any] | None = None, strict_resume: bool = False,
              eval_log_path: str | os.PathLike | None = None, eval_prefix: str = "val_",
              log_header: list[str] | None = None, log_row: Callable[[dict], dict] | None = None,
-             report=None, where: str | None = None) -> tuple[Any, History]:
+             report=None, where: str | None = None, loggers=None) -> tuple[Any, History]:
     """Run ``step_fn`` from the start (or the newest checkpoint of this run) to ``cfg.total_steps``.
 
     (One function on purpose: the order within a step — step, log row, evaluation, checkpoint, prune — is the
@@ -333,6 +352,9 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
       eval_log_path: a CSV of the evaluation rows of its own (then they are not merged into ``cfg.log_path``).
       log_header, log_row: a fixed header and row mapping for ``cfg.log_path`` (see :class:`CsvLog`).
       report, where: how skipped checkpoints are reported (default stderr, `` in <ckpt_dir>``).
+      loggers: :class:`brainvla_jax.train.loggers.Logger` s that receive every logged row (train metrics and
+        evaluations, as the CSV) and are closed at the end; None: ``loggers.make_loggers`` of the CSV log's
+        directory (TensorBoard if importable, W&B if requested) when there is a ``cfg.log_path``, else none.
     Returns:
       ``(final_state, History)``.
     """
@@ -350,6 +372,8 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
         hist.evals = [r for r in log.rows if any(k.startswith(eval_prefix) and v is not None
                                                  for k, v in r.items())] if eval_prefix else []
     best_state = None
+    if loggers is None:
+        loggers = _loggers().make_loggers(Path(cfg.log_path).parent) if cfg.log_path else []
 
     def finish():
         hist.best_step, hist.best_value = meta["best_step"], meta["best_value"]
@@ -357,6 +381,7 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
         return state, hist
 
     if meta["stopped_early"] or start >= cfg.total_steps:
+        _loggers().close_all(loggers)
         return finish()
 
     def ckpt_meta():
@@ -379,6 +404,8 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
                 erow, value, improved, stop = _evaluate(eval_fn, state, done, cfg, meta, eval_prefix)
                 if elog is not None:
                     elog.append(erow)
+                    for lg in loggers:
+                        lg.log(erow)
                 else:
                     row = {**(row or {"step": done}), **erow}
                     hist.evals.append(erow)
@@ -393,6 +420,8 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
             if row is not None:
                 row["time"] = meta["elapsed"]
                 log.append(row)
+                for lg in loggers:
+                    lg.log(row)
             if ckpts is not None and ((cfg.ckpt_every and done % cfg.ckpt_every == 0) or stop or last or force_ckpt):
                 ckpts.save(done, state, ckpt_meta())
                 protect = {meta["best_step"]} if best_ckpts is None and cfg.keep_best else set()
@@ -402,4 +431,5 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
                 break
     finally:
         bar.close()
+        _loggers().close_all(loggers)
     return finish()

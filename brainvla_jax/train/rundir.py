@@ -15,6 +15,13 @@ the budget (total steps) is recorded but not compared, so ``--resume --steps N``
 - ``--resume`` into an empty directory says so and starts at step 0.
 
 Checkpoints carry the ``run_id`` in their metadata; a resume skips (and reports) any checkpoint of another run.
+
+Beside ``run.json`` every run directory gets a **run record**, ``record.json`` (:func:`write_record`; written by
+:func:`prepare_run_dir` for the training stages, by the baselines stage for its directory): the resolved
+config (the fingerprint), the versions of the packages that make the numbers (jax, flax, optax, orbax, numpy,
+mujoco; torch if the process loaded it), the git commit of the code with a dirty flag (None outside a git
+checkout) and the command line. It is written once per run: a resume of the same run keeps the first record
+and appends its own command line to ``resumed``.
 """
 
 from __future__ import annotations
@@ -31,6 +38,9 @@ from typing import Any, Iterable, Mapping
 from brainvla_jax import outputs
 
 RUN_FILE = "run.json"
+RECORD_FILE = "record.json"
+#: distributions whose versions the run record holds (torch only when the process imported it)
+RECORD_PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy", "mujoco", "mujoco-mjx")
 
 
 def _jsonable(x):
@@ -184,7 +194,70 @@ def prepare_run_dir(out: str | os.PathLike, fp: dict, *, resume: bool, force: bo
         rd.report(f"--force: discarded the earlier outputs of this run ({len(found)})")
     outputs.write_json(rec_path, {"run_id": run_id, "fingerprint": fp, "budget": _jsonable(dict(budget or {}))},
                        "run fingerprint", indent=1)
+    write_record(out, fp, run_id)
     return rd
+
+
+def package_versions() -> dict:
+    """{distribution: version or None} of :data:`RECORD_PACKAGES`, plus torch when it is loaded."""
+    from importlib import metadata
+
+    names = list(RECORD_PACKAGES) + (["torch"] if "torch" in sys.modules else [])
+    out = {}
+    for n in names:
+        try:
+            out[n] = metadata.version(n)
+        except metadata.PackageNotFoundError:
+            out[n] = None
+    out["python"] = sys.version.split()[0]
+    return out
+
+
+def git_state(root: str | os.PathLike | None = None) -> dict | None:
+    """{"commit": sha, "dirty": bool} of the git checkout holding ``root`` (default: this package's source);
+    None when it is not a git checkout (an installed wheel) or git is missing."""
+    import subprocess
+
+    root = Path(root) if root is not None else Path(__file__).resolve().parents[2]
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=20)
+        if sha.returncode != 0:
+            return None
+        st = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                            capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": sha.stdout.strip(), "dirty": bool(st.stdout.strip()) if st.returncode == 0 else None}
+
+
+def write_record(out: str | os.PathLike, config: Any, run_id: str | None = None,
+                 argv: list[str] | None = None) -> Path:
+    """Write the run record ``out/record.json`` (see the module docstring) atomically, once per run.
+
+    config: the resolved config of the run (a dataclass or a JSON-able fingerprint). run_id: the run's id
+    (default: the digest of ``config``). argv: the command line (default ``sys.argv``). A record of the same
+    run already there is kept and the new command line appended to its ``resumed`` list.
+    """
+    path = Path(out) / RECORD_FILE
+    run_id = run_id or digest(config)
+    argv = list(sys.argv if argv is None else argv)
+    if path.is_file():
+        try:
+            prev = json.loads(path.read_text())
+        except ValueError:
+            prev = None
+        if isinstance(prev, dict) and prev.get("run_id") == run_id:
+            prev["resumed"] = list(prev.get("resumed", [])) + [argv]
+            outputs.write_json(path, prev, "run record", indent=1)
+            return path
+    import datetime
+
+    rec = {"run_id": run_id, "config": _jsonable(config), "versions": package_versions(), "git": git_state(),
+           "command": argv, "cwd": os.getcwd(),
+           "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+    outputs.write_json(path, rec, "run record", indent=1)
+    return path
 
 
 def count(value: int | None, default: int, name: str = "--steps") -> int:
