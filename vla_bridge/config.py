@@ -41,8 +41,9 @@ class VLAConfig:
 
     name: str = "paper"
     # the shapes of released weights: building it needs a local checkpoint directory (``--base``); False for
-    # the tiny presets, which are randomly initialised (an explicit field instead of testing the name)
-    needs_base: bool = True
+    # the tiny presets, which are randomly initialised (an explicit field instead of testing the name). A property
+    # of the preset, not a shape: left out of equality (a config read back from a checkpoint directory equals it)
+    needs_base: bool = field(default=True, compare=False)
     timm_model_ids: tuple[str, str] = (DINO_ID, SIGLIP_ID)
     timm_kwargs: tuple[Mapping[str, Any], Mapping[str, Any]] = field(default_factory=lambda: ({}, {}))
     image_size: int = 224
