@@ -42,6 +42,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from brainvla_jax.envs import core, d1_hand, d2_fingers  # noqa: E402
 from brainvla_jax.envs import render as R  # noqa: E402
+from brainvla_jax.envs import render_params as RP  # noqa: E402
 from brainvla_jax.envs import sim  # noqa: E402
 
 CHUNK = 8
@@ -91,7 +92,7 @@ def bench_jax(scene, B, queries, reps, render_chunk, dev, rng):
         t = _timeit(lambda: f(p, states, actions), reps)
         out[f"steps_per_s_{mode}"] = B * CHUNK * queries / t
         if mode == "kinematic":
-            rp = R.scene_render_params(scene, "front")
+            rp = RP.scene_render_params(scene, "front")
             chunk = render_chunk if (render_chunk and B > render_chunk) else None
 
             def obs(p, rp, s):

@@ -96,20 +96,7 @@ def score(dataset: str, episodes: list[dict], pred_action: np.ndarray, meas: dic
         # non-finite bins: counted as failures for success; excluded from R² (ours; reported as n_bad_actions)
         ep = dict(session=e["session"], trial=int(e["trial"]), length=n, n_bad=int(bad[i, :n].sum()))
         if spec.scored_by_segment:
-            outs = []
-            for sg in e["segments"]:
-                a, b = sg["start"], sg["stop"]
-                task = sg["task"]
-                text = strings[sg["instruction_id"]] if sg["instruction_id"] >= 0 else ""
-                m = {k: np.asarray(meas[k][i, a:b], np.float64) for k in spec.meas_names}
-                for k in D1_GT:
-                    m[f"{k}_gt"] = np.asarray(e[f"meas_{k}"][a:b], np.float64)
-                ok = metrics.d1_segment_success(task, text, m)
-                if ok is not None and bad[i, a:b].any():
-                    ok = False
-                outs.append(dict(task=task, start=a, stop=b, success=ok))
-                if ok is not None:
-                    task_hits.setdefault(task, []).append((e["session"], bool(ok)))
+            outs = _score_segments(spec, strings, e, meas, i, bad, task_hits)
             ep["segments"] = outs
             s["outcomes"].extend(o["success"] for o in outs)
         else:
@@ -121,6 +108,33 @@ def score(dataset: str, episodes: list[dict], pred_action: np.ndarray, meas: dic
             ep["success"] = ok
             s["outcomes"].append(ok)
         res.per_episode.append(ep)
+    _summarise(res, by_session, task_hits)
+    return res
+
+
+def _score_segments(spec, strings, e: dict, meas: dict, i: int, bad: np.ndarray, task_hits: dict) -> list[dict]:
+    """D1 outcomes of episode ``i``'s task segments (a segment with a non-finite action fails); scored outcomes
+    are added to ``task_hits`` {task: [(session, ok)]}."""
+    outs = []
+    for sg in e["segments"]:
+        a, b = sg["start"], sg["stop"]
+        task = sg["task"]
+        text = strings[sg["instruction_id"]] if sg["instruction_id"] >= 0 else ""
+        m = {k: np.asarray(meas[k][i, a:b], np.float64) for k in spec.meas_names}
+        for k in D1_GT:
+            m[f"{k}_gt"] = np.asarray(e[f"meas_{k}"][a:b], np.float64)
+        ok = metrics.d1_segment_success(task, text, m)
+        if ok is not None and bad[i, a:b].any():
+            ok = False
+        outs.append(dict(task=task, start=a, stop=b, success=ok))
+        if ok is not None:
+            task_hits.setdefault(task, []).append((e["session"], bool(ok)))
+    return outs
+
+
+def _summarise(res: EvalResult, by_session: dict, task_hits: dict) -> None:
+    """Fill ``res``'s per-session, pooled, FALCON, per-dimension and per-task numbers from the episodes'
+    kept bins and outcomes."""
     ys, ps, sids = [], [], []
     for sid, s in sorted(by_session.items()):
         y = np.concatenate(s["y"]); p = np.concatenate(s["p"])
@@ -148,7 +162,6 @@ def score(dataset: str, episodes: list[dict], pred_action: np.ndarray, meas: dic
         rates = np.array([np.mean(v) for v in per_s.values()])
         res.per_task_sr[task] = dict(pooled=float(np.mean([ok for _, ok in hits])), mean=float(rates.mean()),
                                      std=float(rates.std()), n=len(hits))
-    return res
 
 
 def _jsonable(x):

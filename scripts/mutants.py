@@ -145,8 +145,8 @@ MUTANTS: list[Mutant] = [
            "bounds_q99: x_n = clip(2 (x − q01) / (q99 − q01) − 1)", fast=True),
     # ---- checkpoints ---------------------------------------------------------------------------------------
     Mutant("checkpoint_keys_not_renamed",
-           (("vla_bridge/checkpoint.py", 'return _LS.sub(r".\\1.scale_factor", key)', "return key"),
-            ("vla_bridge/checkpoint.py", 'return _LS_FILE.sub(r".\\1.gamma", key)', "return key")),
+           (("vla_bridge/openvla_dir.py", 'return _LS.sub(r".\\1.scale_factor", key)', "return key"),
+            ("vla_bridge/openvla_dir.py", 'return _LS_FILE.sub(r".\\1.gamma", key)', "return key")),
            ("tests/test_checkpoint_layout.py",),
            "a directory in the released layout (ls*.scale_factor), written without our writer, loads exactly"),
     Mutant("checkpoint_restores_oldest",

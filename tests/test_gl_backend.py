@@ -10,6 +10,7 @@ from mujoco import mjx
 
 from brainvla_jax.envs import d1_hand, d2_fingers, gl_backend
 from brainvla_jax.envs import render as R
+from brainvla_jax.envs import render_params as RP
 
 from test_render import MAE_TIGHT, SEG_TIGHT, _need_gl
 
@@ -40,8 +41,8 @@ def _frames(m, rparams, q):
 def test_gl_backend_matches_ray_caster(scene):
     _need_gl()
     m, q = _states(scene, 6, seed=3)
-    rgb_j, seg_j = _frames(m, R.make_render_params(m, "front", 128, 128, backend="jax"), q)
-    rgb_g, seg_g = _frames(m, R.make_render_params(m, "front", 128, 128, backend="mujoco"), q)
+    rgb_j, seg_j = _frames(m, RP.make_render_params(m, "front", 128, 128, backend="jax"), q)
+    rgb_g, seg_g = _frames(m, RP.make_render_params(m, "front", 128, 128, backend="mujoco"), q)
     mae = np.abs(rgb_j - rgb_g).mean()
     agree = (seg_j == seg_g).mean()
     print(f"{scene}: mean |dRGB| {mae:.3f}/255, segmentation agreement {agree:.5f}")
@@ -54,8 +55,8 @@ def test_gl_backend_inside_scan_follows_the_state():
     """Inside one jitted lax.scan (as in the rollout) each step's frame is the one of that step's state."""
     _need_gl()
     m, q = _states("d2", 3, seed=5)
-    rp_g = R.make_render_params(m, "front", 64, 64, backend="mujoco")
-    rp_j = R.make_render_params(m, "front", 64, 64, backend="jax")
+    rp_g = RP.make_render_params(m, "front", 64, 64, backend="mujoco")
+    rp_j = RP.make_render_params(m, "front", 64, 64, backend="jax")
     mm = mjx.put_model(m, impl="jax")
     d0 = mjx.make_data(mm, impl="jax")
 
@@ -76,14 +77,14 @@ def test_backend_selection(monkeypatch):
     assert gl_backend.resolve("auto") == "mujoco"  # CPU-only JAX with a GL context
     assert gl_backend.resolve("jax") == "jax"
     monkeypatch.setenv("BRAINVLA_RENDERER", "jax")
-    assert R.scene_render_params("d2", height=32, width=32).gl_key is None
+    assert RP.scene_render_params("d2", height=32, width=32).gl_key is None
     monkeypatch.setenv("BRAINVLA_RENDERER", "mujoco")
-    assert R.scene_render_params("d2", height=32, width=32).gl_key is not None
+    assert RP.scene_render_params("d2", height=32, width=32).gl_key is not None
     monkeypatch.setenv("BRAINVLA_RENDERER", "opengl")
     with pytest.raises(ValueError, match="BRAINVLA_RENDERER='opengl'"):
-        R.scene_render_params("d2", height=32, width=32)
+        RP.scene_render_params("d2", height=32, width=32)
     with pytest.raises(ValueError, match="unknown renderer backend 'vulkan'"):
-        R.scene_render_params("d2", height=32, width=32, backend="vulkan")
+        RP.scene_render_params("d2", height=32, width=32, backend="vulkan")
 
 
 def test_mujoco_backend_without_gl_says_how_to_fix(monkeypatch):
@@ -97,7 +98,7 @@ def test_batch_split_across_gl_processes_keeps_order(monkeypatch):
     """Frames drawn by 3 GL processes (uneven split of 5 worlds) are the frames one process draws, in order."""
     _need_gl()
     m, q = _states("d1", 5, seed=11)
-    rp = R.make_render_params(m, "front", 48, 48, backend="mujoco")
+    rp = RP.make_render_params(m, "front", 48, 48, backend="mujoco")
     monkeypatch.setenv("BRAINVLA_GL_PROCS", "1")
     one, _ = _frames(m, rp, q)
     monkeypatch.setenv("BRAINVLA_GL_PROCS", "3")
@@ -105,4 +106,4 @@ def test_batch_split_across_gl_processes_keeps_order(monkeypatch):
     np.testing.assert_array_equal(one, three)
     monkeypatch.setenv("BRAINVLA_GL_PROCS", "0")
     with pytest.raises(ValueError, match="BRAINVLA_GL_PROCS='0'"):
-        R.make_render_params(m, "front", 48, 48, backend="mujoco")
+        RP.make_render_params(m, "front", 48, 48, backend="mujoco")

@@ -14,6 +14,7 @@ import pytest
 import brainvla_jax.envs as envs
 from brainvla_jax.envs import base, d1_hand, d2_fingers, sim
 from brainvla_jax.envs import render as R
+from brainvla_jax.envs import render_params as RP
 
 N_STATES = 20  # random states per scene for the OpenGL parity test
 RES = 256  # the paper's render size
@@ -78,7 +79,7 @@ def _states(scene, n=N_STATES, seed=0):
 
 @functools.lru_cache(maxsize=None)
 def _render_fn(scene, camera, res):
-    rp = R.scene_render_params(scene, camera, res, res, backend="jax")
+    rp = RP.scene_render_params(scene, camera, res, res, backend="jax")
     return rp, jax.jit(jax.vmap(R.render_state, in_axes=(None, None, 0)))
 
 
@@ -103,7 +104,7 @@ def test_ray_geometry_matches_mj_multiray(scene, camera):
     res = 64
     states = jax.tree_util.tree_map(lambda x: x[:4], _states(scene))
     p = _params(scene)
-    rp = R.scene_render_params(scene, camera, res, res, backend="jax")
+    rp = RP.scene_render_params(scene, camera, res, res, backend="jax")
 
     @jax.jit
     def geo(states):
@@ -176,9 +177,9 @@ def test_background_and_unsupported_geoms():
     bad = """<mujoco><asset><mesh name="t" vertex="0 0 0 1 0 0 0 1 0 0 0 1"/></asset>
     <worldbody><geom type="mesh" mesh="t"/><camera name="c" pos="0 0 3"/></worldbody></mujoco>"""
     with pytest.raises(ValueError, match="type mesh"):
-        R.make_render_params(mujoco.MjModel.from_xml_string(bad), "c")
+        RP.make_render_params(mujoco.MjModel.from_xml_string(bad), "c")
     with pytest.raises(ValueError, match="available cameras"):
-        R.make_render_params(_mj("d1"), "nope")
+        RP.make_render_params(_mj("d1"), "nope")
     with pytest.raises(ValueError, match=r"qpos \[B, 7\]"):
         R.render_qpos(d1_hand.mjcf(), np.zeros((2, 3)), np.zeros((2, 2, 3)), "front", 8, 8)
 
@@ -291,7 +292,7 @@ def test_observe_shape_and_no_recompile():
     the silent recompile of platform.md, shown here too so that the advice stays true."""
     scene = "d2"
     p = _params(scene)
-    rp = R.scene_render_params(scene, "front", backend="jax")  # the ray caster's observe
+    rp = RP.scene_render_params(scene, "front", backend="jax")  # the ray caster's observe
     sp = sim.SimParams(env=p, render=rp)
     obs = jax.jit(jax.vmap(sim.observe, in_axes=(None, 0)))
     states = jax.tree_util.tree_map(lambda x: x[:4], _states(scene))
@@ -313,7 +314,7 @@ def test_observe_shape_and_no_recompile():
 def test_render_batch_chunked_equals_vmapped():
     scene = "d2"
     p = _params(scene)
-    rp = R.scene_render_params(scene, "front", 32, 32, backend="jax")
+    rp = RP.scene_render_params(scene, "front", 32, 32, backend="jax")
     states = jax.tree_util.tree_map(lambda x: x[:6], _states(scene))
     d = jax.jit(jax.vmap(base.render_data, in_axes=(None, 0)))(p, states)
     cam = rp.cam_id

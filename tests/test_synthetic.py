@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from brainvla_jax.data import splits
+from brainvla_jax.data import synth_behaviour
 from brainvla_jax.data import synthetic as syn
 from brainvla_jax.data.falcon import BIN, TASKS, load_recording
 
@@ -194,7 +195,7 @@ def test_m2_trials_alternate_and_end_at_target(recs):
             off = np.round(g - 0.5, 3)
             if not centre[k]:
                 mags = sorted({abs(o) for o in off if o != 0})
-                assert len(mags) == 1 and mags[0] in syn.M2_OFFSETS
+                assert len(mags) == 1 and mags[0] in synth_behaviour.M2_OFFSETS
                 patterns.add("index" if off[1] == 0 else "mrs" if off[0] == 0 else
                              "both-same" if off[0] == off[1] else "both-opposite")
         assert np.all((r.position >= 0) & (r.position <= 1))

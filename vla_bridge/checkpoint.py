@@ -14,11 +14,9 @@ Directory layout (read and written; OpenVLA-OFT's ``finetune.py`` writes the sam
     brainvla_policy.json                (ours) OFT shapes (chunk, dims) and whether the root weights are the
                                         LoRA-merged model (OFT's convention) or the unmerged base
 
-Backbone keys are the module names of :class:`~vla_bridge.prismatic.PrismaticVLA`, except LayerScale: files
-store ``…ls1.scale_factor`` where timm has ``…ls1.gamma``. Loading builds on the meta device and assigns each
-shard's tensors (``load_state_dict(assign=True)``), so memory peaks at one copy on the target device; the rotary
-buffers (not stored) are rebuilt. Missing, unexpected or mis-shaped keys raise ``ValueError`` listing them.
-No network is ever used; ``.pt`` files are read with ``torch.load(..., weights_only=True)``.
+The backbone's directory (shards, LayerScale key renaming, ``load_openvla_dir``, dataset statistics) is
+:mod:`vla_bridge.openvla_dir`; its public names are re-exported here, where callers import them. ``.pt`` files
+are read with ``torch.load(..., weights_only=True)``; no network is ever used.
 """
 
 from __future__ import annotations
@@ -35,209 +33,17 @@ from torch import nn
 
 from vla_bridge.config import VLAConfig, from_hf_config, to_hf_config
 from vla_bridge.oft import OFTPolicyModel, apply_lora
-from vla_bridge.prismatic import DINO_MEAN, DINO_STD, SIGLIP_MEAN, SIGLIP_STD, PrismaticVLA
+from vla_bridge.openvla_dir import (INDEX_NAME, STATS_NAME, LoadedVLA, from_file_key, list_keys, load_backbone_weights_,
+                                    load_dataset_statistics, load_openvla_dir, read_json, save_backbone,
+                                    save_dataset_statistics, to_file_key)
+from vla_bridge.prismatic import DINO_MEAN, DINO_STD, SIGLIP_MEAN, SIGLIP_STD
 from vla_bridge.tokenizer import PromptTokenizer
 
-INDEX_NAME = "model.safetensors.index.json"
 POLICY_META = "brainvla_policy.json"
-STATS_NAME = "dataset_statistics.json"
 ADAPTER_DIR = "lora_adapter"
-_LS = re.compile(r"\.(ls[12])\.gamma$")
-_LS_FILE = re.compile(r"\.(ls[12])\.scale_factor$")
 _EXTRA = re.compile(r"^(action_head|proprio_projector)--(.+)\.pt$")
 
 RootWeights = Literal["merged", "unmerged", "none"]
-
-
-def to_file_key(key: str) -> str:
-    """timm name -> checkpoint name (``ls1.gamma`` -> ``ls1.scale_factor``)."""
-    return _LS.sub(r".\1.scale_factor", key)
-
-
-def from_file_key(key: str) -> str:
-    """checkpoint name -> timm name (``ls1.scale_factor`` -> ``ls1.gamma``)."""
-    return _LS_FILE.sub(r".\1.gamma", key)
-
-
-def _list(keys, n: int = 12) -> str:
-    keys = sorted(keys)
-    more = f" … (+{len(keys) - n} more)" if len(keys) > n else ""
-    return ", ".join(keys[:n]) + more
-
-
-def _read_json(path: Path, what: str) -> dict:
-    if not path.is_file():
-        raise ValueError(f"{what}: {str(path)!r} not found.")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{what}: {str(path)!r} is not valid JSON ({e}).") from e
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# dataset statistics
-
-def load_dataset_statistics(path: str | os.PathLike) -> dict:
-    """Read ``dataset_statistics.json`` (a file or a checkpoint directory holding one)."""
-    p = Path(path)
-    if p.is_dir():
-        p = p / STATS_NAME
-    stats = _read_json(p, "dataset statistics")
-    for name, s in stats.items():
-        if not isinstance(s, dict) or "action" not in s or not {"q01", "q99"} <= set(s["action"]):
-            raise ValueError(f"{str(p)!r}: entry {name!r} lacks action.q01/q99 (expected the OpenVLA "
-                             "dataset_statistics.json layout {dataset: {action: {q01, q99, …}, proprio: …}}).")
-    return stats
-
-
-def save_dataset_statistics(directory: str | os.PathLike, stats: Mapping) -> Path:
-    def plain(x):
-        if isinstance(x, Mapping):
-            return {k: plain(v) for k, v in x.items()}
-        if hasattr(x, "tolist"):
-            return x.tolist()
-        if isinstance(x, (list, tuple)):
-            return [plain(v) for v in x]
-        return x
-
-    p = Path(directory) / STATS_NAME
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(plain(stats), indent=2))
-    return p
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# the backbone (OpenVLA HF directory)
-
-def _shard_files(d: Path) -> tuple[dict[str, str], list[str]]:
-    """weight_map {key: shard file} and the ordered list of shard files."""
-    if (d / INDEX_NAME).is_file():
-        idx = _read_json(d / INDEX_NAME, "safetensors index")
-        wm = idx.get("weight_map")
-        if not isinstance(wm, dict) or not wm:
-            raise ValueError(f"{str(d / INDEX_NAME)!r} has no weight_map.")
-        return wm, sorted(set(wm.values()))
-    if (d / "model.safetensors").is_file():
-        return {}, ["model.safetensors"]
-    raise ValueError(f"no weights in {str(d)!r}: expected {INDEX_NAME} + shards (or model.safetensors).")
-
-
-def _open_shard(path: Path, device):
-    from safetensors import SafetensorError, safe_open
-
-    if not path.is_file():
-        raise ValueError(f"shard {path.name!r} listed in the index is missing from {str(path.parent)!r}.")
-    try:
-        return safe_open(str(path), framework="pt", device=str(device))
-    except SafetensorError as e:
-        raise ValueError(f"shard {str(path)!r} is truncated or corrupt ({e}); copy it again from the source "
-                         "checkpoint.") from e
-
-
-def load_backbone_weights_(vla: nn.Module, directory: str | os.PathLike, device="cpu",
-                           dtype: torch.dtype | None = None) -> None:
-    """Assign the backbone weights of ``directory`` into ``vla`` (a PrismaticVLA, typically on meta), shard by
-    shard. Every key of ``vla.state_dict()`` must be in the files exactly once with the same shape."""
-    d = Path(directory)
-    weight_map, shards = _shard_files(d)
-    expected = {to_file_key(k): v for k, v in vla.state_dict().items()}
-    seen: set[str] = set()
-    unexpected, misshaped = [], []
-    for shard in shards:
-        f = _open_shard(d / shard, device)
-        with f:
-            keys = list(f.keys())
-            listed = {k for k, s in weight_map.items() if s == shard}
-            if weight_map and listed - set(keys):
-                raise ValueError(f"shard {shard!r} lacks keys its index lists: {_list(listed - set(keys))}.")
-            part = {}
-            for k in keys:
-                if k not in expected:
-                    unexpected.append(k)
-                    continue
-                try:
-                    t = f.get_tensor(k)
-                except Exception as e:  # noqa: BLE001 - safetensors raises its own error types
-                    raise ValueError(f"shard {str(d / shard)!r}: cannot read {k!r} ({e}); the file is truncated "
-                                     "or corrupt.") from e
-                if tuple(t.shape) != tuple(expected[k].shape):
-                    misshaped.append(f"{k} (file {tuple(t.shape)}, model {tuple(expected[k].shape)})")
-                    continue
-                part[from_file_key(k)] = t.to(dtype) if dtype is not None else t
-                seen.add(k)
-        if unexpected or misshaped:
-            break
-        res = vla.load_state_dict(part, strict=False, assign=True)
-        if res.unexpected_keys:  # cannot happen (filtered above); keep the check honest
-            unexpected += list(res.unexpected_keys)
-    missing = set(expected) - seen
-    problems = []
-    if missing:
-        problems.append(f"missing keys ({len(missing)}): {_list(missing)}")
-    if unexpected:
-        problems.append(f"unexpected keys ({len(unexpected)}): {_list(unexpected)}")
-    if misshaped:
-        problems.append(f"mis-shaped keys ({len(misshaped)}): {_list(misshaped)}")
-    if problems:
-        raise ValueError(f"checkpoint {str(d)!r} does not match the model built from its config.json: "
-                         + "; ".join(problems) + ". Check timm_model_ids/text_config, or the shard files.")
-
-
-@dataclass
-class LoadedVLA:
-    vla: PrismaticVLA
-    cfg: VLAConfig
-    tokenizer: PromptTokenizer
-    config_json: dict
-
-
-def load_openvla_dir(path: str | os.PathLike, device="cpu", *, dtype: torch.dtype | None = None,
-                     **cfg_overrides) -> LoadedVLA:
-    """Load a local OpenVLA HF directory's backbone and tokenizer onto ``device`` (no network, no remote code).
-
-    ``cfg_overrides`` set OFT fields the OpenVLA config does not hold (action_dim, proprio_dim, chunk, …).
-    """
-    d = Path(path)
-    cj = _read_json(d / "config.json", "OpenVLA config")
-    cfg = from_hf_config(cj, **cfg_overrides)
-    with torch.device("meta"):
-        vla = PrismaticVLA(cfg)
-    load_backbone_weights_(vla, d, device=device, dtype=dtype)
-    vla.rebuild_rotary_(torch.device(device))
-    tok = PromptTokenizer.from_dir(d, pad_id=cfg.pad_token_id)
-    return LoadedVLA(vla, cfg, tok, cj)
-
-
-def save_backbone(directory: str | os.PathLike, state: Mapping[str, torch.Tensor], *,
-                  max_shard_bytes: int = 5 * 1024 ** 3) -> None:
-    """Write backbone tensors (timm names) as ``model-0000k-of-0000n.safetensors`` + index, file key names."""
-    from safetensors.torch import save_file
-
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    items = [(to_file_key(k), v.detach().contiguous().cpu()) for k, v in state.items()]
-    shards, cur, size = [], [], 0
-    for k, v in items:
-        nb = v.numel() * v.element_size()
-        if cur and size + nb > max_shard_bytes:
-            shards.append(cur)
-            cur, size = [], 0
-        cur.append((k, v))
-        size += nb
-    if cur:
-        shards.append(cur)
-    n = len(shards)
-    for old in d.glob("model-*-of-*.safetensors"):
-        old.unlink()
-    weight_map, total = {}, 0
-    for i, sh in enumerate(shards, 1):
-        name = f"model-{i:05d}-of-{n:05d}.safetensors"
-        save_file({k: v for k, v in sh}, str(d / name), metadata={"format": "pt"})
-        for k, v in sh:
-            weight_map[k] = name
-            total += v.numel() * v.element_size()
-    (d / INDEX_NAME).write_text(json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map},
-                                           indent=2))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -255,7 +61,7 @@ def _find_extra(d: Path, kind: str, step: int | str | None) -> Path | None:
         for key in (f"{step}_checkpoint", str(step)):
             if key in cands:
                 return cands[key]
-        raise ValueError(f"no {kind}--{step}_checkpoint.pt in {str(d)!r}; found {_list(p.name for p in cands.values())}.")
+        raise ValueError(f"no {kind}--{step}_checkpoint.pt in {str(d)!r}; found {list_keys(p.name for p in cands.values())}.")
     if len(cands) == 1:
         return next(iter(cands.values()))
     if "latest_checkpoint" in cands:
@@ -263,7 +69,7 @@ def _find_extra(d: Path, kind: str, step: int | str | None) -> Path | None:
     steps = {int(k.split("_")[0]): p for k, p in cands.items() if k.split("_")[0].isdigit()}
     if steps:
         return steps[max(steps)]
-    raise ValueError(f"several {kind} files in {str(d)!r} ({_list(p.name for p in cands.values())}); pass step=.")
+    raise ValueError(f"several {kind} files in {str(d)!r} ({list_keys(p.name for p in cands.values())}); pass step=.")
 
 
 def _read_extra(path: Path, device) -> dict[str, torch.Tensor]:
@@ -288,11 +94,11 @@ def _load_module_strict(module: nn.Module, sd: Mapping[str, torch.Tensor], what:
            if tuple(sd[k].shape) != tuple(own[k].shape)]
     problems = []
     if missing:
-        problems.append(f"missing keys: {_list(missing)}")
+        problems.append(f"missing keys: {list_keys(missing)}")
     if unexpected:
-        problems.append(f"unexpected keys: {_list(unexpected)}")
+        problems.append(f"unexpected keys: {list_keys(unexpected)}")
     if bad:
-        problems.append(f"mis-shaped keys: {_list(bad)}")
+        problems.append(f"mis-shaped keys: {list_keys(bad)}")
     if problems:
         raise ValueError(f"{what}: " + "; ".join(problems) + ".")
     module.load_state_dict(sd, strict=True, assign=assign)
@@ -305,7 +111,7 @@ def oft_dims_from_extras(d: Path, step=None) -> dict:
     if ah is not None:
         sd = _read_extra(ah, "cpu")
         if "model.fc2.weight" not in sd:
-            raise ValueError(f"{str(ah)!r}: missing keys model.fc2.weight (found {_list(sd)}); not an OFT "
+            raise ValueError(f"{str(ah)!r}: missing keys model.fc2.weight (found {list_keys(sd)}); not an OFT "
                              "L1RegressionActionHead state dict.")
         out["action_dim"] = int(sd["model.fc2.weight"].shape[0])
         out["head_hidden"] = int(sd["model.fc1.weight"].shape[0])
@@ -315,7 +121,7 @@ def oft_dims_from_extras(d: Path, step=None) -> dict:
     if pp is not None:
         sd = _read_extra(pp, "cpu")
         if "fc1.weight" not in sd:
-            raise ValueError(f"{str(pp)!r}: missing keys fc1.weight (found {_list(sd)}); not an OFT "
+            raise ValueError(f"{str(pp)!r}: missing keys fc1.weight (found {list_keys(sd)}); not an OFT "
                              "ProprioProjector state dict.")
         out["proprio_dim"] = int(sd["fc1.weight"].shape[1])
     return out
@@ -359,7 +165,7 @@ def load_lora_adapter_(model: OFTPolicyModel, directory: str | os.PathLike, devi
     from safetensors.torch import load_file
 
     d = Path(directory)
-    ac = _read_json(d / "adapter_config.json", "LoRA adapter config")
+    ac = read_json(d / "adapter_config.json", "LoRA adapter config")
     f = d / "adapter_model.safetensors"
     if not f.is_file():
         raise ValueError(f"LoRA adapter: {str(f)!r} not found (adapter_model.bin is not read: unsafe pickle).")
@@ -373,30 +179,30 @@ def load_lora_adapter_(model: OFTPolicyModel, directory: str | os.PathLike, devi
         m = pat.match(k)
         (targets.add(m.group(1)) if m else bad.append(k))
     if bad:
-        raise ValueError(f"LoRA adapter {str(f)!r}: unexpected keys {_list(bad)} (expected "
+        raise ValueError(f"LoRA adapter {str(f)!r}: unexpected keys {list_keys(bad)} (expected "
                          "base_model.model.<module>.lora_A/B.weight; bias/modules_to_save are not supported).")
     modules = dict(model.vla.named_modules())
     absent = [t for t in targets if t not in modules]
     if absent:
-        raise ValueError(f"LoRA adapter {str(f)!r} targets modules the model lacks: {_list(absent)}.")
+        raise ValueError(f"LoRA adapter {str(f)!r} targets modules the model lacks: {list_keys(absent)}.")
     apply_lora(model, rank=int(ac.get("r", model.cfg.lora_rank)), alpha=int(ac.get("lora_alpha", 16)),
                dropout=float(ac.get("lora_dropout", 0.0)), targets=sorted(targets))
     own = set(_lora_state_dict(model))
     problems = []
     if own - set(sd):
-        problems.append(f"missing keys: {_list(own - set(sd))}")
+        problems.append(f"missing keys: {list_keys(own - set(sd))}")
     cur = {k: v.shape for k, v in _lora_state_dict(model).items()}
     mis = [f"{k} (file {tuple(v.shape)}, model {tuple(cur[k])})" for k, v in sd.items()
            if k in cur and tuple(v.shape) != tuple(cur[k])]
     if mis:
-        problems.append(f"mis-shaped keys: {_list(mis)}")
+        problems.append(f"mis-shaped keys: {list_keys(mis)}")
     if problems:
         raise ValueError(f"LoRA adapter {str(f)!r}: " + "; ".join(problems) + ".")
     if dtype is not None:
         sd = {k: v.to(dtype) for k, v in sd.items()}
     res = set_peft_model_state_dict(model.vla, sd)
     if getattr(res, "unexpected_keys", None):
-        raise ValueError(f"LoRA adapter {str(f)!r}: peft rejected keys {_list(res.unexpected_keys)}.")
+        raise ValueError(f"LoRA adapter {str(f)!r}: peft rejected keys {list_keys(res.unexpected_keys)}.")
 
 
 def base_state_dict(model: OFTPolicyModel, *, merged: bool) -> dict[str, torch.Tensor]:
@@ -494,7 +300,7 @@ def load_policy(path: str | os.PathLike, device="cpu", *, dtype: torch.dtype | N
     ``cfg_overrides``. Missing heads are an error (a bare OpenVLA directory: use :func:`load_openvla_dir`).
     """
     d = Path(path)
-    meta = _read_json(d / POLICY_META, "policy metadata") if (d / POLICY_META).is_file() else {}
+    meta = read_json(d / POLICY_META, "policy metadata") if (d / POLICY_META).is_file() else {}
     root = meta.get("root_weights", "merged")
     src = d
     if root == "none" or not ((d / INDEX_NAME).is_file() or (d / "model.safetensors").is_file()):
@@ -512,8 +318,8 @@ def load_policy(path: str | os.PathLike, device="cpu", *, dtype: torch.dtype | N
         if k in meta:
             over[k] = meta[k]
     over.update(cfg_overrides)
-    cj = _read_json(d / "config.json", "OpenVLA config") if (d / "config.json").is_file() else \
-        _read_json(src / "config.json", "OpenVLA config")
+    cj = read_json(d / "config.json", "OpenVLA config") if (d / "config.json").is_file() else \
+        read_json(src / "config.json", "OpenVLA config")
     cfg = from_hf_config(cj, **over)
     if meta.get("preset"):
         cfg = cfg.replace(name=str(meta["preset"]))
@@ -540,3 +346,9 @@ def load_policy(path: str | os.PathLike, device="cpu", *, dtype: torch.dtype | N
     stats = load_dataset_statistics(d) if (d / STATS_NAME).is_file() else None
     st = meta.get("step")
     return LoadedPolicy(model, cfg, tok, stats, st, meta)
+
+
+__all__ = ["ADAPTER_DIR", "INDEX_NAME", "POLICY_META", "STATS_NAME", "LoadedPolicy", "LoadedVLA", "RootWeights",
+           "base_state_dict", "from_file_key", "load_backbone_weights_", "load_dataset_statistics",
+           "load_lora_adapter_", "load_openvla_dir", "load_policy", "oft_dims_from_extras", "save_backbone",
+           "save_dataset_statistics", "save_lora_adapter", "save_policy", "to_file_key"]

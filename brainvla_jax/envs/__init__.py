@@ -4,6 +4,7 @@ Modules: ``base`` (shared types: PoseMap, EnvParams/EnvInit/EnvState, Scene; kin
 ``d1_hand`` / ``d2_fingers`` (one per scene: MJCF, its params/init/state, reset/step/proprio/measurements,
 pose maps, placement; each exports ``SCENE``), ``registry`` (scene name -> Scene, re-exported here),
 ``render`` (the ray caster, observation_transform, render_state, render_qpos, the OpenGL reference),
+``render_params`` (RenderParams: geoms, lights and camera read from the model; scene_render_params),
 ``gl_backend`` (MuJoCo's OpenGL renderer as a backend), ``sim`` (SimParams, Env, observe, make_env).
 The function ``render.render`` is deliberately not re-exported here, so that ``brainvla_jax.envs.render``
 stays the module. ``envs`` imports nothing of ``brainvla_jax`` above it (tests/test_import_rules.py).
@@ -21,14 +22,8 @@ from brainvla_jax.envs.registry import (
     step,
     step_chunk,
 )
-from brainvla_jax.envs.render import (
-    RenderParams,
-    make_render_params,
-    observation_transform,
-    render_batch,
-    render_qpos,
-    scene_render_params,
-)
+from brainvla_jax.envs.render import observation_transform, render_batch, render_qpos
+from brainvla_jax.envs.render_params import RenderParams, make_render_params, scene_render_params
 from brainvla_jax.envs.sim import Env, SimParams, make_env, observe, observe_qpos
 
 __all__ = [

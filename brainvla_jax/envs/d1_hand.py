@@ -111,15 +111,8 @@ _RGBA = {
 }
 
 
-def mjcf(offsamples: int | None = None) -> str:
-    """The D1 scene as MJCF text (open it with ``python -m mujoco.viewer``).
-
-    Args:
-      offsamples: optional ``<visual><quality offsamples>``; 0 turns off MuJoCo's multisampling for
-        pixel-exact comparisons (default: MuJoCo's 4).
-    """
-    c = _RGBA
-    q = "" if offsamples is None else f'\n    <quality offsamples="{int(offsamples)}"/>'
+def _slots_xml(c: dict) -> list[str]:
+    """The board's source and target slots (geoms + sites), one MJCF fragment per slot."""
     bz = BOARD_HALF[2] + LIFT
     slots = []
     for i, x in enumerate(SLOT_X):
@@ -131,6 +124,50 @@ def mjcf(offsamples: int | None = None) -> str:
             f'pos="{x} {TARGET_Y} {bz + TARGET_SIZE[1]:.4f}" rgba="{c["target"]}"/>\n'
             f'      <site name="target{i}" pos="{x} {TARGET_Y} {bz + TARGET_SIZE[1] + TARGET_DROP:.4f}"/>\n'
         )
+    return slots
+
+
+def _hand_xml(c: dict, r) -> str:
+    """The hand body of :func:`mjcf`: 3 slides + roll, pinch (index, middle), scoop (ring, little), thumb."""
+    return f"""    <body name="hand" pos="{HAND_ROOT[0]} {HAND_ROOT[1]} {HAND_ROOT[2]}">
+      <inertial pos="0 0 0" mass="0.05" diaginertia="2e-5 2e-5 2e-5"/>
+      <joint name="tx" type="slide" axis="1 0 0" range="{r[0, 0]} {r[0, 1]}"/>
+      <joint name="ty" type="slide" axis="0 1 0" range="{r[1, 0]} {r[1, 1]}"/>
+      <joint name="tz" type="slide" axis="0 0 1" range="{r[2, 0]} {r[2, 1]}"/>
+      <body name="wrist">
+        <joint name="roll" type="hinge" axis="1 0 0" range="{r[3, 0]} {r[3, 1]}"/>
+        <geom name="wrist" type="capsule" fromto="0.035 0 0 -0.015 0 0" size="0.018" rgba="{c["wrist"]}"/>
+        <geom name="palm" type="box" pos="-0.06 0 0" size="0.045 0.013 0.042" rgba="{c["palm"]}"/>
+        <site name="hand_ref" pos="-0.13 -0.035 0"/>
+        <body name="pinch" pos="-0.105 0 0.02">
+          <joint name="pinch" type="hinge" axis="0 0 1" range="{r[4, 0]} {r[4, 1]}"/>
+          <geom name="index" type="capsule" fromto="0 0 0.011 -0.075 0 0.011" size="0.0085" rgba="{c["index"]}"/>
+          <geom name="middle" type="capsule" fromto="0 0 -0.009 -0.08 0 -0.009" size="0.0085" rgba="{c["middle"]}"/>
+        </body>
+        <body name="scoop" pos="-0.105 0 -0.02">
+          <joint name="scoop" type="hinge" axis="0 0 1" range="{r[5, 0]} {r[5, 1]}"/>
+          <geom name="ring" type="capsule" fromto="0 0 0.009 -0.072 0 0.009" size="0.0082" rgba="{c["ring"]}"/>
+          <geom name="little" type="capsule" fromto="0 0 -0.011 -0.058 0 -0.011" size="0.0075" rgba="{c["little"]}"/>
+        </body>
+        <body name="thumb" pos="-0.03 -0.012 0.042">
+          <joint name="thumb" type="hinge" axis="1 0 0" range="{r[6, 0]} {r[6, 1]}"/>
+          <geom name="thumb" type="capsule" fromto="0 0 0 -0.05 -0.03 0.02" size="0.0105" rgba="{c["thumb"]}"/>
+        </body>
+      </body>
+    </body>
+"""
+
+
+def mjcf(offsamples: int | None = None) -> str:
+    """The D1 scene as MJCF text (open it with ``python -m mujoco.viewer``).
+
+    Args:
+      offsamples: optional ``<visual><quality offsamples>``; 0 turns off MuJoCo's multisampling for
+        pixel-exact comparisons (default: MuJoCo's 4).
+    """
+    c = _RGBA
+    q = "" if offsamples is None else f'\n    <quality offsamples="{int(offsamples)}"/>'
+    slots = _slots_xml(c)
     r = JOINT_RANGES
     return f"""<mujoco model="brainvla_d1_hand">
   <compiler angle="radian" autolimits="true"/>
@@ -164,33 +201,7 @@ def mjcf(offsamples: int | None = None) -> str:
     <body name="target" mocap="true" pos="-0.05 0.15 0.968">
       <geom name="target" type="cylinder" size="{ACTIVE_TARGET_SIZE[0]} {ACTIVE_TARGET_SIZE[1]}" rgba="{c["active_target"]}"/>
     </body>
-    <body name="hand" pos="{HAND_ROOT[0]} {HAND_ROOT[1]} {HAND_ROOT[2]}">
-      <inertial pos="0 0 0" mass="0.05" diaginertia="2e-5 2e-5 2e-5"/>
-      <joint name="tx" type="slide" axis="1 0 0" range="{r[0, 0]} {r[0, 1]}"/>
-      <joint name="ty" type="slide" axis="0 1 0" range="{r[1, 0]} {r[1, 1]}"/>
-      <joint name="tz" type="slide" axis="0 0 1" range="{r[2, 0]} {r[2, 1]}"/>
-      <body name="wrist">
-        <joint name="roll" type="hinge" axis="1 0 0" range="{r[3, 0]} {r[3, 1]}"/>
-        <geom name="wrist" type="capsule" fromto="0.035 0 0 -0.015 0 0" size="0.018" rgba="{c["wrist"]}"/>
-        <geom name="palm" type="box" pos="-0.06 0 0" size="0.045 0.013 0.042" rgba="{c["palm"]}"/>
-        <site name="hand_ref" pos="-0.13 -0.035 0"/>
-        <body name="pinch" pos="-0.105 0 0.02">
-          <joint name="pinch" type="hinge" axis="0 0 1" range="{r[4, 0]} {r[4, 1]}"/>
-          <geom name="index" type="capsule" fromto="0 0 0.011 -0.075 0 0.011" size="0.0085" rgba="{c["index"]}"/>
-          <geom name="middle" type="capsule" fromto="0 0 -0.009 -0.08 0 -0.009" size="0.0085" rgba="{c["middle"]}"/>
-        </body>
-        <body name="scoop" pos="-0.105 0 -0.02">
-          <joint name="scoop" type="hinge" axis="0 0 1" range="{r[5, 0]} {r[5, 1]}"/>
-          <geom name="ring" type="capsule" fromto="0 0 0.009 -0.072 0 0.009" size="0.0082" rgba="{c["ring"]}"/>
-          <geom name="little" type="capsule" fromto="0 0 -0.011 -0.058 0 -0.011" size="0.0075" rgba="{c["little"]}"/>
-        </body>
-        <body name="thumb" pos="-0.03 -0.012 0.042">
-          <joint name="thumb" type="hinge" axis="1 0 0" range="{r[6, 0]} {r[6, 1]}"/>
-          <geom name="thumb" type="capsule" fromto="0 0 0 -0.05 -0.03 0.02" size="0.0105" rgba="{c["thumb"]}"/>
-        </body>
-      </body>
-    </body>
-  </worldbody>
+{_hand_xml(c, r)}  </worldbody>
   <actuator>
 {"".join(f'    <velocity name="{j}" joint="{j}"/>{chr(10)}' for j in JOINT_NAMES)}  </actuator>
 </mujoco>

@@ -10,7 +10,7 @@ in the main process crashed a later ``import torch``/triton) - so nothing else i
 agreement ≥ 0.999, mean |ΔRGB| ≈ 0.02-0.06/255). On a GPU the ray caster stays the default: a host callback
 inside a GPU rollout would be a device->host round trip per query.
 
-Selection (``render.scene_render_params(..., backend=...)``, default from ``BRAINVLA_RENDERER``):
+Selection (``render_params.scene_render_params(..., backend=...)``, default from ``BRAINVLA_RENDERER``):
 ``"jax"`` always ray casts; ``"mujoco"`` always uses this module (error if no GL context); ``"auto"`` uses this
 module when JAX's default backend is the CPU and a headless GL context can be made, else the ray caster.
 """

@@ -15,7 +15,7 @@ from typing import Mapping
 import flax.struct as struct
 import jax.numpy as jnp
 
-from brainvla_jax.envs import base, registry, render
+from brainvla_jax.envs import base, registry, render, render_params
 
 
 @struct.dataclass
@@ -23,7 +23,7 @@ class SimParams:
     """Env params + render params of one scene (arrays are leaves; sizes are static)."""
 
     env: base.EnvParams
-    render: render.RenderParams
+    render: render_params.RenderParams
     obs_size: int = struct.field(pytree_node=False, default=render.OBS_SIZE)
     crop_area: float = struct.field(pytree_node=False, default=render.CROP_AREA)
 
@@ -75,12 +75,12 @@ class Env:
 
 
 def make_env(scene: str, *, pose_map=None, mode: base.Mode = "kinematic", camera: str = "front",
-             render_size: int = render.RENDER_SIZE, obs_size: int = render.OBS_SIZE,
+             render_size: int = render_params.RENDER_SIZE, obs_size: int = render.OBS_SIZE,
              crop_area: float = render.CROP_AREA, backend: str | None = None) -> Env:
     """The :class:`Env` of a registered scene.
 
     pose_map: a ``PoseMap`` or (scale [D], offset [D]) for scenes whose pose map is fitted (D1); ignored by
-    scenes with a fixed map (D2). backend: the renderer (see ``render.scene_render_params``).
+    scenes with a fixed map (D2). backend: the renderer (see ``render_params.scene_render_params``).
     """
     sc = registry.get_scene(scene)
     kw = {}
@@ -90,5 +90,6 @@ def make_env(scene: str, *, pose_map=None, mode: base.Mode = "kinematic", camera
                                     offset=jnp.asarray(pose_map[1], jnp.float32))
         kw["pose_map"] = pose_map
     ep = sc.make_params(mode=mode, **kw)
-    rp = render.scene_render_params(sc.name, camera=camera, height=render_size, width=render_size, backend=backend)
+    rp = render_params.scene_render_params(sc.name, camera=camera, height=render_size, width=render_size,
+                                           backend=backend)
     return Env(scene=sc, params=SimParams(env=ep, render=rp, obs_size=int(obs_size), crop_area=float(crop_area)))

@@ -56,15 +56,15 @@ def test_synth_nwb_disk_full_keeps_the_old_file_and_no_temporary(session, tmp_pa
 
 
 def test_synth_ground_truth_failure_keeps_the_old_npz(session, tmp_path, monkeypatch):
-    from brainvla_jax.data import synthetic
+    from brainvla_jax.data import synth_nwb
 
     nwb = tmp_path / "s.nwb"
-    synthetic._write_groundtruth(nwb, session, save_rates=False)
-    npz, js = synthetic.groundtruth_paths(nwb)
+    synth_nwb.write_groundtruth(nwb, session, save_rates=False)
+    npz, js = synth_nwb.groundtruth_paths(nwb)
     before = snapshot(tmp_path)
     monkeypatch.setattr(np, "savez", _enospc)
     with pytest.raises(ValueError, match="no space left"):
-        synthetic._write_groundtruth(nwb, session, save_rates=False)
+        synth_nwb.write_groundtruth(nwb, session, save_rates=False)
     assert snapshot(tmp_path) == before and leftovers(tmp_path) == []
     assert set(np.load(npz).files) == set(session.params) and json.loads(js.read_text()) == json.loads(
         json.dumps(session.info))
