@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from brainvla_jax.sweep import Sweep, read_table, run_sweep, trainers
+from brainvla_jax.sweep import Sweep, lstm_cells, read_table, run_sweep, trainers
 from brainvla_jax.sweep import engine
 
 # debug budgets: every cell trains a few steps with two evaluations (early stopping and best-state logic run)
@@ -123,12 +123,12 @@ def test_vmapped_lstm_equals_sequential_train_lstm(m2_store):
 
     cells = _sweep(m2_store.path, "lstm").cells({})
     cfg = cells[0].config
-    d = trainers.lstm_data(m2_store)
-    params, graphdef, ym, ys = trainers.lstm_fit_group(d, cfg, cells)
+    d = lstm_cells.lstm_data(m2_store)
+    params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells)
     counts = d.val[0][0]
     outs = []
     for i, c in enumerate(cells):
-        ref = trainers.lstm_fit_sequential(d, cfg, c.fraction, c.seed)
+        ref = lstm_cells.lstm_fit_sequential(d, cfg, c.fraction, c.seed)
         got = lstm.LSTMState(params=engine.unstack(params, i), y_mean=ym[i], y_scale=ys[i], graphdef=graphdef,
                              cfg=ref.cfg)
         a, b = lstm.predict_lstm(ref, counts), lstm.predict_lstm(got, counts)
@@ -144,11 +144,11 @@ def test_vmapped_decode_equals_predict_lstm(m2_store):
 
     cells = _sweep(m2_store.path, "lstm").cells({})[:2]
     cfg = cells[0].config
-    d = trainers.lstm_data(m2_store)
-    params, graphdef, ym, ys = trainers.lstm_fit_group(d, cfg, cells)
+    d = lstm_cells.lstm_data(m2_store)
+    params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells)
     eps = trainers.test_episodes(m2_store, cfg)
-    lc = trainers.lstm_config(cfg)
-    preds = trainers.lstm_decode(m2_store, eps, graphdef, params, ym, ys, lc.window_bins, lc.eval_batch,
+    lc = lstm_cells.lstm_config(cfg)
+    preds = lstm_cells.lstm_decode(m2_store, eps, graphdef, params, ym, ys, lc.window_bins, lc.eval_batch,
                                  engine.cell_mesh())
     from brainvla_jax.stages import build
 

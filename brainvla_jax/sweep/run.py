@@ -92,7 +92,7 @@ def group_cells(cells: Sequence[Cell], plan: Callable[[Cell], tuple] | None = No
 
 def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None) -> dict[str, list[dict]]:
     """Train and evaluate K cells of one group in one vmapped program: ``{cell.id: rows}``."""
-    from brainvla_jax.sweep import mlp, trainers
+    from brainvla_jax.sweep import lstm_cells, mlp, trainers
 
     cfg = cells[0].config
     eps = trainers.test_episodes(store, cfg)
@@ -104,10 +104,10 @@ def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None) -> dict[str
         scales = np.stack([d.scale for d in data] + [data[0].scale] * (_lead(states) - len(data)))
         preds = trainers.poyo_decode(store, eps, trainers.poyo_forward(states, mesh), scales)
     elif variant == "lstm":
-        d = trainers.lstm_data(store)
-        lc = trainers.lstm_config(cfg)
-        params, graphdef, ym, ys = trainers.lstm_fit_group(d, cfg, cells, mesh=mesh)
-        preds = trainers.lstm_decode(store, eps, graphdef, params, ym, ys, lc.window_bins, lc.eval_batch, mesh)
+        d = lstm_cells.lstm_data(store)
+        lc = lstm_cells.lstm_config(cfg)
+        params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells, mesh=mesh)
+        preds = lstm_cells.lstm_decode(store, eps, graphdef, params, ym, ys, lc.window_bins, lc.eval_batch, mesh)
     elif variant == "mlp":
         preds = mlp.fit_decode_group(store, cfg, cells, eps, mesh=mesh)
     else:
@@ -130,7 +130,7 @@ def _mesh():
 
 def plan_of(store, cell: Cell, cache: dict) -> tuple:
     """The part of a cell's program shape that depends on its data (step budget, batch size)."""
-    from brainvla_jax.sweep import trainers
+    from brainvla_jax.sweep import lstm_cells, trainers
 
     if cell.variant in RUNNERS:
         return ("runner", cell.id)  # one cell at a time
@@ -138,8 +138,8 @@ def plan_of(store, cell: Cell, cache: dict) -> tuple:
         return trainers.poyo_plan(store, cell.config, cell)
     if cell.variant == "lstm":
         if "lstm" not in cache:
-            cache["lstm"] = trainers.lstm_data(store)
-        return trainers.lstm_plan(cache["lstm"], cell.config, cell)
+            cache["lstm"] = lstm_cells.lstm_data(store)
+        return lstm_cells.lstm_plan(cache["lstm"], cell.config, cell)
     return ()
 
 

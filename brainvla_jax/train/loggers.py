@@ -132,8 +132,13 @@ def make_loggers(run_dir: str | os.PathLike, names: str | Sequence[str] | None =
     """The extra loggers (beside the CSV log) of a run writing into ``run_dir``."""
     names = requested(names)
     out: list[Logger] = []
-    if "tensorboard" in names or ("auto" in names and tensorboard_available()):
+    if "tensorboard" in names:
         out.append(TensorBoardLogger(Path(run_dir) / "tensorboard"))
+    elif "auto" in names and tensorboard_available():
+        try:
+            out.append(TensorBoardLogger(Path(run_dir) / "tensorboard"))
+        except Exception as exc:  # "auto" never stops a run: the CSV log is always written
+            print(f"warning: TensorBoard logging off ({exc})", file=sys.stderr)
     if "wandb" in names:
         out.append(WandbLogger(run_dir, config))
     return out
