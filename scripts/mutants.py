@@ -186,6 +186,12 @@ MUTANTS: list[Mutant] = [
              "meta = {}"),),
            ("tests/test_vla_train.py::test_stage_b_interrupted_run_resumes_its_early_stopping_and_logs",),
            "stage B's checkpoints carry the loop's early-stopping state and a resume restores it"),
+    Mutant("stage_c_forgets_loop_state",
+           (("brainvla_jax/stages/encoder.py", "        return state, _loop_meta(meta)\n",
+             "        return state, {\"run_id\": meta.get(\"run_id\")}\n"),),
+           ("tests/test_stage_c.py::test_stage_c_interrupted_and_resumed_equals_an_uninterrupted_run",),
+           "stage C's checkpoints carry the loop's early-stopping state and a resume restores it (same stop step, "
+           "logs and params as an uninterrupted run)"),
 ]
 
 

@@ -105,3 +105,100 @@ def test_stage_c_step_as_run_lowers_the_loss(captured):
         losses.append(m["loss"])
     assert np.all(np.isfinite(losses))
     assert losses[-1] < losses[0] * 0.99, losses
+
+
+# ---- stage C in the one training loop: an interrupted run resumes to the uninterrupted one ---------------------
+
+#: scripted validation losses by step (evaluated every ckpt_every = 2 steps): the best at step 2, then no
+#: improvement, so with patience 2 an uninterrupted run stops early at step 6
+_VAL = {2: 1.0, 4: 2.0, 6: 2.0, 8: 2.0, 10: 2.0}
+
+
+class _Killed(Exception):
+    pass
+
+
+def _scripted_stage_c(monkeypatch, store, out, policy_dir, *, kill_at=None, resume=False):
+    """stage C ("both": the host-side torch step) for 10 steps with the scripted validation; ``kill_at``: the
+    batch of that step raises (a run killed mid-way, after its row of the step before was logged)."""
+    real_batch_fn = encoder_stage._stage_c_batch_fn
+
+    def batch_fn(*args):
+        fn = real_batch_fn(*args)
+
+        def batch(step):
+            if step == kill_at:
+                raise _Killed(step)
+            return fn(step)
+
+        return batch
+
+    monkeypatch.setattr(encoder_stage, "_stage_c_batch_fn", batch_fn)
+    monkeypatch.setattr(encoder_stage, "_stage_c_validate_fn",
+                        lambda *a: (lambda state: {"loss": _VAL[int(state.step)]}))
+    cfg = dataclasses.replace(get_pipeline("debug-d2"), ckpt_every=2, stage_c_patience=2)
+    return cfg, encoder_stage.stage_c(cfg, store, out, policy_dir, objective="both", steps=10, resume=resume,
+                                      progress=False)
+
+
+def _log(d):
+    import csv
+
+    with open(d / "log.csv", newline="") as f:
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in csv.DictReader(f)]
+
+
+def test_stage_c_interrupted_and_resumed_equals_an_uninterrupted_run(debug_stores, debug_policy_m2, tmp_path,
+                                                                     monkeypatch):
+    import json
+
+    from brainvla_jax.data.episodes import EpisodeStore
+
+    store = debug_stores["m2"]
+    cfg, straight = _scripted_stage_c(monkeypatch, store, tmp_path / "a", debug_policy_m2)
+    assert straight["step"] == 6 and straight["best_step"] == 2  # early stop: patience 2 after the best at 2
+    with pytest.raises(_Killed):
+        _scripted_stage_c(monkeypatch, store, tmp_path / "b", debug_policy_m2, kill_at=5)
+    assert [r["step"] for r in _log(tmp_path / "b")] == ["1", "2", "3", "4", "5"]  # row 5 is past checkpoint 4
+    _, resumed = _scripted_stage_c(monkeypatch, store, tmp_path / "b", debug_policy_m2, resume=True)
+    # the early-stopping state of checkpoint 4 (best 1.0 at step 2, one bad evaluation) was resumed: the run
+    # stops at step 6 as the uninterrupted one (forgetting it would train on to step 8 or 10)
+    assert resumed.keys() == straight.keys()
+    for k, v in straight.items():
+        assert resumed[k] == pytest.approx(v, rel=1e-6), k
+    a, b = _log(tmp_path / "a"), _log(tmp_path / "b")
+    assert [r["step"] for r in b] == [str(s) for s in range(1, 7)] and [r["val_loss"] for r in b] == \
+        [r["val_loss"] for r in a] == ["", "1.000000", "", "2.000000", "", "2.000000"]
+    for ra, rb in zip(a, b):
+        for k in ("loss", "action_loss", "align_loss"):
+            assert float(rb[k]) == pytest.approx(float(ra[k]), rel=1e-5, abs=1e-6), (ra["step"], k)
+    for name in ("early_stopping.json", "encoder.json"):
+        assert json.loads((tmp_path / "b" / name).read_text()) == json.loads((tmp_path / "a" / name).read_text())
+    assert json.loads((tmp_path / "b" / "early_stopping.json").read_text()) == {"best": 1.0, "best_step": 2, "bad": 2}
+    with EpisodeStore(store) as s:
+        for which in ("last", "best"):  # ckpt/ (step 6) and ckpt_best/ (step 2)
+            pa = jax.tree.leaves(encoder_stage.load_encoder(tmp_path / "a", cfg, s, which=which)[1])
+            pb = jax.tree.leaves(encoder_stage.load_encoder(tmp_path / "b", cfg, s, which=which)[1])
+            for x, y in zip(pa, pb):
+                np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+
+
+def test_stage_c_checkpoints_written_before_the_one_loop_resume_their_early_stopping_state(tmp_path):
+    """Checkpoints of the earlier stage C loop carry {"es": {best, best_step, bad}}: read as the loop's state."""
+    import json
+
+    from flax import nnx
+
+    from brainvla_jax.encoder import SpikeEncoder, encoder_config
+    from brainvla_jax.train import Checkpointer, EncoderTrainModel, TrainState, make_optimizer, restore_newest
+
+    state = TrainState.create(EncoderTrainModel(SpikeEncoder(encoder_config("debug"), nnx.Rngs(0))),
+                              make_optimizer(1e-3), 0)
+    ck = Checkpointer(tmp_path / "ckpt", keep=3)
+    ck.save(4, state, {"objective": "both", "run_id": "r", "es": {"best": 0.5, "best_step": 2, "bad": 1}})
+    hooks = encoder_stage.StageCCheckpoints(ck, "both", tmp_path / "early_stopping.json")
+    _, meta, step = restore_newest(hooks, state, run_id="r")
+    assert step == 4 and (meta["best_value"], meta["best_step"], meta["bad_evals"]) == (0.5, 2, 1)
+    hooks.save(6, state, {**meta, "bad_evals": 2, "elapsed": 0.0, "stopped_early": False})
+    assert json.loads((tmp_path / "early_stopping.json").read_text()) == {"best": 0.5, "best_step": 2, "bad": 2}
+    assert Checkpointer(tmp_path / "ckpt").restore(state, 6)[1]["objective"] == "both"

@@ -21,7 +21,8 @@ Batches come from ``batch_fn(step) -> dict``:
 
 Stage C: :func:`stage_c_step` — JAX encoder forward under ``jax.vjp`` → Z [B, 38, D] → DLPack → frozen policy,
 L1 loss, backward to dL/dZ → DLPack → JAX pullback (+ λ_align × alignment gradient, through the same vjp) →
-optax update. :func:`make_stage_c_step` is the same step with both JAX halves jitted once.
+optax update. :func:`make_stage_c_step` is the same step with both JAX halves jitted once;
+``brainvla_jax.stages.encoder`` wraps it as a step of the one loop (``run_loop``), like stage B's torch step.
 
 JAX and torch on one GPU: set ``XLA_PYTHON_CLIENT_PREALLOCATE=false`` (or ``XLA_PYTHON_CLIENT_MEM_FRACTION``)
 before JAX initialises, or JAX takes 75 % of the memory the 7B policy needs.

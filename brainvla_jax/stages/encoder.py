@@ -5,7 +5,6 @@ back, and held-out instruction retrieval from its latents.
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -57,19 +56,22 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
 
     The encoder forward runs in JAX under ``jax.vjp``; Z crosses to the frozen torch policy through DLPack,
     which returns dL_action/dZ; one pullback with cotangents (dL/dZ, λ) gives the combined gradient
-    (``vla_bridge.train.make_stage_c_step``). Orbax checkpoints every ``cfg.ckpt_every`` steps; ``resume``
-    restores the newest valid checkpoint of this run and continues with the same batches (batch = f(seed,
-    step)); ``out`` records the run fingerprint (``train.rundir``), so another run's directory is refused.
+    (``vla_bridge.train.make_stage_c_step``). The step runs in the one training loop
+    (:func:`brainvla_jax.train.run.run_loop`): every ``cfg.ckpt_every`` steps (and at the end) the validation
+    objective is evaluated, the best encoder saved to ``ckpt_best/``, the latest to ``ckpt/`` (orbax, last 3)
+    and training stops after ``cfg.stage_c_patience`` evaluations without improvement. ``resume`` restores the
+    newest valid checkpoint of this run with its early-stopping state and continues with the same batches
+    (batch = f(seed, step)); ``out`` records the run fingerprint (``train.rundir``), so another run's
+    directory is refused.
     """
-    import jax
     import jax.numpy as jnp
-    from tqdm.auto import tqdm
 
     from brainvla_jax import outputs
     from brainvla_jax.data import instructions as instr
     from brainvla_jax.data.samples import FrameRenderer, StoreSampler
     from brainvla_jax.train import rundir
-    from brainvla_jax.train.checkpoint import Checkpointer
+    from brainvla_jax.train.checkpoint import Checkpointer, OrbaxCheckpoints
+    from brainvla_jax.train.run import LoopConfig, run_loop
 
     out = Path(out)
     store = EpisodeStore(store_path)
@@ -88,66 +90,63 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     state, ecfg = _encoder_state(cfg, store, out_dim, cfg.stage_c_lr)
     sampler = StoreSampler(store, "train", cfg.stage_c_batch, seed=1, fraction=fraction)
     frames = FrameRenderer(datasets.store_env(store, cfg), crop=True)
-    ck = Checkpointer(out / "ckpt", keep=3)
-    start, restored = 0, None
-    if run.resume:
-        restored = ck.restore_valid(state, run_id=run.run_id)
-        if restored is not None:
-            state, start = restored[0], int(restored[0].step)
-    step_fn = _stage_c_step_fn(cfg, objective, state, policy, frames)
     val_batches = _stage_c_val_batches(cfg, store, objective, frames)
-    validate = _stage_c_validate_fn(cfg, objective, state, policy, lang, val_batches)
-    best_ck = Checkpointer(out / "ckpt_best", keep=1)
-    es = dict((restored[1] if restored else {}).get("es") or {"best": None, "best_step": None, "bad": 0})
-    logf, w = _stage_c_log(out / "log.csv", start)
-    bar = tqdm(total=total, initial=start, desc=f"stage C ({objective})", disable=not progress)
-    t0 = time.time()
-    m = {}
-    train_batch = _stage_c_batch_fn(cfg, objective, sampler, frames)
-    try:
-        for step in range(start, total):
-            b = train_batch(step)
-            ids = jnp.asarray(b["instruction_id"], jnp.int32)
-            enc = dict(unit=jnp.asarray(b["unit"]), time=jnp.asarray(b["time"]), type=jnp.asarray(b["type"]),
-                       mask=jnp.asarray(b["mask"]), instruction_ids=ids, z_lang=lang[ids],
-                       key=jax.random.fold_in(state.rng, step))
-            state, m = step_fn(state, enc, b)
-            last = (step + 1) % cfg.ckpt_every == 0 or step + 1 == total
-            vl = validate(state) if (last and val_batches) else None
-            w.writerow([step + 1, f"{m['loss']:.6f}", f"{m['action_loss']:.6f}", f"{m['align_loss']:.6f}",
-                        f"{time.time() - t0:.2f}", "" if vl is None else f"{vl:.6f}"])
-            bar.update(1)
-            bar.set_postfix(loss=f"{m['loss']:.4f}", **({} if vl is None else {"val": f"{vl:.4f}"}))
-            if last:
-                logf.flush()
-                if _stage_c_checkpoint(cfg, objective, step + 1, state, vl, es, ck, best_ck, run.run_id, out,
-                                       progress):
-                    break
-    finally:
-        bar.close()
-        logf.close()
+    validate = _stage_c_validate_fn(cfg, objective, state, policy, lang, val_batches) if val_batches else None
+    loop = LoopConfig(total_steps=total, ckpt_every=cfg.ckpt_every, eval_every=cfg.ckpt_every if validate else 0,
+                      eval_at_end=True, patience=cfg.stage_c_patience if validate else None,
+                      log_path=str(out / "log.csv"), ckpt_dir=str(out / "ckpt"), resume=run.resume, keep=3,
+                      progress=progress, desc=f"stage C ({objective})")
+    ckpts = StageCCheckpoints(Checkpointer(out / "ckpt", keep=3), objective,
+                              out / "early_stopping.json" if validate else None)
+    state, hist = run_loop(state, _stage_c_step_fn(cfg, objective, state, policy, frames, lang),
+                           _stage_c_batch_fn(cfg, objective, sampler, frames), loop, eval_fn=validate,
+                           ckpts=ckpts, best_ckpts=OrbaxCheckpoints(Checkpointer(out / "ckpt_best", keep=1)),
+                           run_id=run.run_id, log_header=list(_LOG_HEADER), log_row=_stage_c_log_row)
+    ran = int(state.step) > hist.start_step
+    if hist.stopped_early and ran and progress:
+        print(f"stage C: early stop at step {int(state.step)} (best val {hist.best_value:.4f} at step "
+              f"{hist.best_step})")
+    m = {k: hist.rows[-1][k] for k in _METRICS} if ran else {}
     outputs.write_json(out / "encoder.json", dict(preset=cfg.encoder, out_dim=out_dim, n_units=ecfg.n_units,
                                                   objective=objective, steps=int(state.step), policy=str(policy_dir),
-                                                  best_step=es["best_step"], best_val_loss=es["best"]), lock=False)
+                                                  best_step=hist.best_step, best_val_loss=hist.best_value),
+                       lock=False)
     store.close()
-    return {"step": int(state.step), "best_step": es["best_step"], "best_val_loss": es["best"], **m}
+    return {"step": int(state.step), "best_step": hist.best_step, "best_val_loss": hist.best_value, **m}
 
 
-def _stage_c_step_fn(cfg, objective: str, state, policy, frames):
-    """``step(state, enc, batch) -> (state, metrics)`` of the objective: a jitted JAX step for "align"; for
-    "action" / "both" the host-side step of :func:`vla_bridge.train.make_stage_c_step` (encoder vjp in JAX, the
+#: the step metrics of stage C and the columns of its log.csv
+_METRICS = ("loss", "action_loss", "align_loss")
+_LOG_HEADER = ("step", *_METRICS, "seconds", "val_loss")
+
+
+def _stage_c_log_row(r: dict) -> dict:
+    """log.csv's row (the step's losses, seconds since the run started, the validation loss when evaluated)."""
+    return {"step": r["step"], **{k: f"{r[k]:.6f}" for k in _METRICS}, "seconds": f"{r['time']:.2f}",
+            "val_loss": "" if r.get("val_loss") is None else f"{r['val_loss']:.6f}"}
+
+
+def _stage_c_step_fn(cfg, objective: str, state, policy, frames, lang):
+    """The loop's ``step(state, batch, step) -> (state, metrics)`` of the objective on the encoder inputs
+    (tokens, language targets): a jitted JAX step for "align"; for "action" / "both" the host-side step of
+    :func:`vla_bridge.train.make_stage_c_step` (encoder vjp in JAX with a dropout key folded from the step, the
     action loss through the frozen torch policy)."""
     import jax
+    import jax.numpy as jnp
 
     from brainvla_jax.align import mean_over_latents, multi_positive_contrastive_loss
     from brainvla_jax.train.loop import make_encoder_step
 
+    def enc_inputs(b):
+        ids = jnp.asarray(b["instruction_id"], jnp.int32)
+        return dict(unit=jnp.asarray(b["unit"]), time=jnp.asarray(b["time"]), type=jnp.asarray(b["type"]),
+                    mask=jnp.asarray(b["mask"]), instruction_ids=ids, z_lang=lang[ids])
+
     if objective == "align":
         jstep = jax.jit(make_encoder_step("align"))
 
-        def align_step(state, enc, b):
-            enc.pop("key")
-            state, mm = jstep(state, enc)
+        def align_step(state, b, step):
+            state, mm = jstep(state, enc_inputs(b))
             return state, {"loss": float(mm["loss"]), "action_loss": float("nan"),
                            "align_loss": float(mm["align_loss"])}
 
@@ -169,10 +168,11 @@ def _stage_c_step_fn(cfg, objective: str, state, policy, frames):
     lam = cfg.lambda_align if objective == "both" else 0.0
     cstep = make_stage_c_step(enc_apply, align_fn, state.tx, policy, lambda_align=lam)
 
-    def action_step(state, enc, b):
-        enc.update(images=b["images"] if "images" in b else frames(b["qpos"], b["mocap_pos"]),
-                   proprio=b["pose"].astype(np.float32),
-                   actions=b["chunk"].astype(np.float32))
+    def action_step(state, b, step):
+        enc = enc_inputs(b)
+        enc.update(key=jax.random.fold_in(state.rng, step),
+                   images=b["images"] if "images" in b else frames(b["qpos"], b["mocap_pos"]),
+                   proprio=b["pose"].astype(np.float32), actions=b["chunk"].astype(np.float32))
         params, opt_state, m = cstep(state.params, state.opt_state, enc)
         return state.replace(params=params, opt_state=opt_state, step=state.step + 1), m
 
@@ -197,10 +197,9 @@ def _stage_c_val_batches(cfg, store: EpisodeStore, objective: str, frames) -> li
 
 
 def _stage_c_validate_fn(cfg, objective: str, state, policy, lang, val_batches: list[dict]):
-    """``validate(state) -> float``: the training objective on the validation batches, without dropout.
-
-    Evaluated every ckpt_every steps; the best encoder is kept in ckpt_best/ and training stops after
-    ``stage_c_patience`` evaluations without improvement (None: never stop early)."""
+    """The loop's ``eval_fn``: ``validate(state) -> {"loss": float}``, the training objective on the validation
+    batches, without dropout (the loop logs it as ``val_loss``, keeps the best encoder in ckpt_best/ and stops
+    after ``stage_c_patience`` evaluations without improvement; None: never stop early)."""
     import jax.numpy as jnp
     from flax import nnx
 
@@ -208,7 +207,7 @@ def _stage_c_validate_fn(cfg, objective: str, state, policy, lang, val_batches: 
 
     graphdef, frozen = state.graphdef, state.frozen
 
-    def validate(state):
+    def validate(state) -> dict:
         model = nnx.merge(graphdef, state.params, frozen)
         tot = []
         for vb in val_batches:
@@ -223,24 +222,9 @@ def _stage_c_validate_fn(cfg, objective: str, state, policy, lang, val_batches: 
 
             lact = validation_action_l1(policy, vb["images"], vb["pose"], vb["chunk"], z)
             tot.append(lact + (cfg.lambda_align * la if objective == "both" else 0.0))
-        return float(np.mean(tot))
+        return {"loss": float(np.mean(tot))}
 
     return validate
-
-
-def _stage_c_log(log_path: Path, start: int):
-    """The CSV log (file, writer), continued at ``start``: rows past the checkpoint are dropped (they will be
-    recomputed identically)."""
-    import csv
-
-    from brainvla_jax.train import rundir
-
-    new = start == 0 or not rundir.truncate_csv(log_path, start)
-    logf = open(log_path, "w" if new else "a", newline="")
-    w = csv.writer(logf)
-    if new:
-        w.writerow(["step", "loss", "action_loss", "align_loss", "seconds", "val_loss"])
-    return logf, w
 
 
 def _stage_c_batch_fn(cfg, objective: str, sampler, frames):
@@ -269,28 +253,40 @@ def _stage_c_batch_fn(cfg, objective: str, sampler, frames):
     return train_batch
 
 
-def _stage_c_checkpoint(cfg, objective: str, step: int, state, vl, es: dict, ck, best_ck, run_id: str, out: Path,
-                        progress: bool) -> bool:
-    """At a checkpoint step: update early stopping with the validation loss ``vl`` (None: no validation), save
-    the best and the latest checkpoints; True when training should stop early."""
-    from brainvla_jax import outputs
+class StageCCheckpoints:
+    """The loop's checkpoint hooks for stage C's latest checkpoints (``ckpt/``, orbax through
+    :class:`~brainvla_jax.train.checkpoint.OrbaxCheckpoints`): each save also records the objective and, with
+    ``sidecar``, rewrites ``early_stopping.json`` (a readable copy of the loop's early-stopping state; the
+    checkpoint's meta is what resume trusts). Checkpoints written before stage C ran in the one loop keep that
+    state under ``"es"`` ({best, best_step, bad}); a restore reads it as the loop's state."""
 
-    if vl is not None:
-        if es["best"] is None or vl < es["best"]:
-            es.update(best=vl, best_step=step, bad=0)
-            best_ck.save(step, state, {"val_loss": vl, "run_id": run_id})
-        else:
-            es["bad"] += 1
-    ck.save(step, state, {"objective": objective, "run_id": run_id, "es": es})
-    if vl is None:
-        return False
-    # a readable copy; the checkpoint's meta is what resume trusts
-    outputs.write_json(out / "early_stopping.json", es, "early-stopping state", lock=False)
-    if cfg.stage_c_patience is not None and es["bad"] >= cfg.stage_c_patience:
-        if progress:
-            print(f"stage C: early stop at step {step} (best val {es['best']:.4f} at step {es['best_step']})")
-        return True
-    return False
+    def __init__(self, ck, objective: str, sidecar: Path | None):
+        from brainvla_jax.train.checkpoint import OrbaxCheckpoints
+
+        self.inner, self.objective, self.sidecar = OrbaxCheckpoints(ck), objective, sidecar
+
+    def steps(self) -> list[int]:
+        return self.inner.steps()
+
+    def save(self, step: int, state, meta: dict) -> None:
+        from brainvla_jax import outputs
+
+        self.inner.save(step, state, {**meta, "objective": self.objective})
+        if self.sidecar is not None:
+            es = {"best": meta["best_value"], "best_step": meta["best_step"], "bad": meta["bad_evals"]}
+            outputs.write_json(self.sidecar, es, "early-stopping state", lock=False)
+
+    def restore(self, step: int, like):
+        state, meta = self.inner.restore(step, like)
+        return state, _loop_meta(meta)
+
+
+def _loop_meta(meta: dict) -> dict:
+    """The loop state of a stage C checkpoint's meta (also of one written before the one loop: ``"es"``)."""
+    es = meta.get("es")
+    if isinstance(es, dict) and "best_value" not in meta:
+        meta = {**meta, "best_value": es.get("best"), "best_step": es.get("best_step"), "bad_evals": es.get("bad", 0)}
+    return meta
 
 
 def instruction_retrieval(cfg, store_path, encoder_dir, policy_dir, split: str = "test", n_batches: int = 16,
