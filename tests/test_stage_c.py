@@ -114,6 +114,9 @@ def test_stage_c_step_as_run_lowers_the_loss(captured):
 _VAL = {2: 1.0, 4: 2.0, 6: 2.0, 8: 2.0, 10: 2.0}
 
 
+_REAL_BATCH_FN = encoder_stage._stage_c_batch_fn  # (each run below patches the module's name again)
+
+
 class _Killed(Exception):
     pass
 
@@ -121,10 +124,8 @@ class _Killed(Exception):
 def _scripted_stage_c(monkeypatch, store, out, policy_dir, *, kill_at=None, resume=False):
     """stage C ("both": the host-side torch step) for 10 steps with the scripted validation; ``kill_at``: the
     batch of that step raises (a run killed mid-way, after its row of the step before was logged)."""
-    real_batch_fn = encoder_stage._stage_c_batch_fn
-
     def batch_fn(*args):
-        fn = real_batch_fn(*args)
+        fn = _REAL_BATCH_FN(*args)
 
         def batch(step):
             if step == kill_at:
