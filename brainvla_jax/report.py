@@ -284,3 +284,23 @@ def plot_table1(rows: list[dict], path: Path):
     fig.tight_layout()
     outputs.save_figure(fig, path, dpi=120)
     plt.close(fig)
+
+
+def similarity_heatmaps(mats: Sequence[np.ndarray], titles: Sequence[str], path: Path, suptitle: str = ""):
+    """Square ``[N, N]`` similarity matrices side by side as heatmaps on one colour scale [-1, 1] (the
+    neural–language similarity figure); NaN entries (instructions with no held-out sample) are left blank."""
+    plt = pyplot()
+
+    fig, axs = plt.subplots(1, len(mats), figsize=(4.2 * len(mats) + 0.8, 4))
+    axs = np.atleast_1d(axs)
+    im = None
+    for ax, m, t in zip(axs, mats, titles):
+        im = ax.imshow(np.ma.masked_invalid(np.asarray(m, float)), cmap="RdBu_r", vmin=-1, vmax=1)
+        ax.set_title(t, fontsize=9)
+        ax.set_xlabel("instruction")
+        ax.set_ylabel("instruction")
+    fig.colorbar(im, ax=list(axs), shrink=0.8, label="cosine similarity")
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=9)
+    outputs.save_figure(fig, path, dpi=120)
+    plt.close(fig)

@@ -25,7 +25,8 @@ from experiments import _common as C
 pytestmark = pytest.mark.slow  # ~4-5 min on 2 shared cores (stage B/C, baselines, rollouts for D1 and D2)
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = ("table1_decoding", "oracle_policy", "ablation_modality", "per_dimension", "task_level", "latency")
+SCRIPTS = ("table1_decoding", "oracle_policy", "ablation_modality", "per_dimension", "task_level", "latency",
+           "alignment_matrix")
 FAST = ["--preset", "debug", "--torch-threads", "1", "--quiet"]
 
 
@@ -282,3 +283,56 @@ def test_latency_tiny(tmp_path):
         assert r["ms_per_obs"] == pytest.approx(r["median_ms"] / r["batch"])
     assert len(md_rows(tmp_path / "latency.md")) == 4
     check_png(tmp_path / "latency.png")
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Alignment matrix (issue 14 item 3.4)
+
+def test_offdiag_correlation_and_cosine_matrix():
+    from brainvla_jax.stages import alignment
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(6, 5))
+    m = alignment.cosine_matrix(x)
+    np.testing.assert_allclose(np.diag(m), 1.0, atol=1e-12)
+    np.testing.assert_allclose(m, m.T)
+    assert alignment.offdiag_correlation(m, m) == pytest.approx(1.0)
+    assert alignment.offdiag_correlation(m, -m) == pytest.approx(-1.0)
+    x[2] = np.nan  # an instruction with no held-out sample: its row and column are left out, not zero
+    m2 = alignment.cosine_matrix(x)
+    assert np.isnan(m2[2]).all() and np.isnan(m2[:, 2]).all() and np.isfinite(np.delete(m2, 2, 0)[:, [0, 1, 3]]).all()
+
+
+def test_alignment_matrix_debug(shared):
+    from brainvla_jax.config import get_pipeline
+    from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.data import instructions as instr
+    from brainvla_jax.stages import alignment
+    from brainvla_jax.stages.policy import load_trained_policy
+    from experiments import alignment_matrix
+
+    rows = alignment_matrix.main(FAST + ["--out", str(shared), "--datasets", "m2", "--batches", "4"])
+    assert [r["dataset"] for r in rows] == ["m2"]
+    r = rows[0]
+    assert 0 <= r["top1"] <= r["top5"] <= 1 and r["n"] == 4 * 32
+    assert 1 <= r["instructions_seen"] <= r["n_instructions"] and math.isfinite(r["offdiag_corr"])
+    csv_rows = read_csv(shared / "alignment_matrix.csv")
+    assert [c["dataset"] for c in csv_rows] == ["m2"] and float(csv_rows[0]["top5"]) == pytest.approx(r["top5"])
+    check_png(shared / "alignment_matrix_m2.png")
+    mats = json.loads((shared / "alignment_matrix.json").read_text())["matrices"]["m2"]
+    neural, lang, counts = (np.array(mats[k], float) for k in ("neural", "language", "counts"))
+    assert counts.sum() == r["n"] and len(mats["instructions"]) == r["n_instructions"]
+    seen = counts > 0
+    # the neural matrix is over the held-out embeddings of the seen instructions only (NaN elsewhere) ...
+    assert np.isnan(neural[~seen]).all() and np.allclose(np.diag(neural)[seen], 1.0, atol=1e-6)
+    # ... and the language one is the frozen policy's instruction embeddings (not the neural ones, not another
+    # instruction order)
+    store = EpisodeStore(shared / "m2" / "episodes.h5")
+    try:
+        pol = load_trained_policy(shared / "m2" / "policy", store)
+        want = alignment.cosine_matrix(np.array(pol.language_targets(list(instr.instructions("m2")))))
+    finally:
+        store.close()
+    np.testing.assert_allclose(lang, want, atol=1e-5)
+    assert get_pipeline("debug-d2").dataset == "m2"
+
