@@ -26,7 +26,8 @@ pytestmark = pytest.mark.slow  # ~4-5 min on 2 shared cores (stage B/C, baseline
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ("table1_decoding", "oracle_policy", "ablation_modality", "per_dimension", "task_level", "latency",
-           "alignment_matrix")
+           "alignment_matrix", "component_ablation",
+           "data_efficiency")
 FAST = ["--preset", "debug", "--torch-threads", "1", "--quiet"]
 
 
