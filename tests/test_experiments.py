@@ -337,3 +337,40 @@ def test_alignment_matrix_debug(shared):
     np.testing.assert_allclose(lang, want, atol=1e-5)
     assert get_pipeline("debug-d2").dataset == "m2"
 
+
+# ------------------------------------------------------------------------------------------------------------
+# Component ablation (issue 14 item 3.1)
+
+@pytest.mark.timeout(2400)  # trains extra stage C runs / sweep cells; minutes on 2 shared cores
+def test_component_ablation_debug(shared):
+    from brainvla_jax.stages import ablation
+    from brainvla_jax.sweep import read_table
+    from experiments import component_ablation
+
+    rows = component_ablation.main(FAST + ["--out", str(shared), "--datasets", "m2"])
+    labels = [ablation.LABELS[v] for v in component_ablation.ROWS]
+    assert [r["method"] for r in rows] == labels
+    back = read_csv(shared / "component_ablation.csv")
+    assert [(r["method"], r["dataset"]) for r in back] == [(m, "D2") for m in labels]
+    for r in rows:
+        assert math.isfinite(r["r2_mean"]) and math.isfinite(r["sr_mean"]) and 0 <= r["sr_mean"] <= 1
+        assert r["r2_std"] >= 0 and r["n_sessions"] >= 1 and r["n_scored"] > 0
+    check_png(shared / "component_ablation.png")
+    by = {v: r for v, r in zip(component_ablation.ROWS, rows)}
+    d2 = shared / "m2"
+    # w/o VLA adaptation: stage C against the un-adapted (no-LoRA) policy, not the LoRA one
+    assert Path(by["no_adaptation"]["policy_dir"]) == d2 / "policy_heads"
+    assert json.loads((d2 / "policy_heads" / cache.STAMP).read_text())["lora"] is False
+    meta = json.loads((Path(by["no_adaptation"]["encoder_dir"]) / "encoder.json").read_text())
+    assert Path(meta["policy"]) == d2 / "policy_heads" and meta["objective"] == "both"
+    # w/o language: the action loss only (zero alignment weight), against the LoRA policy
+    meta = json.loads((Path(by["no_language"]["encoder_dir"]) / "encoder.json").read_text())
+    assert meta["objective"] == "action" and Path(meta["policy"]) == d2 / "policy"
+    fp = json.loads((Path(by["no_language"]["encoder_dir"]) / "run.json").read_text())["fingerprint"]
+    assert fp["objective"] == "action"
+    assert Path(by["full"]["encoder_dir"]) == d2 / "encoder"
+    # w/o VLA: the MLP decoder of the sweep, one row per test session
+    t = read_table(Path(by["no_vla"]["sweep_dir"]) / "table.csv")
+    assert {r["variant"] for r in t} == {"mlp"} and len(t) == by["no_vla"]["n_sessions"]
+    np.testing.assert_allclose(np.mean([r["r2"] for r in t]), by["no_vla"]["r2_mean"], rtol=1e-6)
+
