@@ -171,7 +171,7 @@ def test_a_killed_training_run_leaves_no_lock_file(tmp_path):
     assert r.returncode != 0 and "another process is writing the run directory" in r.stderr
     w.send_signal(signal.SIGKILL)
     w.wait()
-    assert sorted(p.name for p in d.iterdir()) == ["notes.txt", "run.json"]  # nothing hidden left behind
+    assert sorted(p.name for p in d.iterdir()) == ["notes.txt", "record.json", "run.json"]  # nothing hidden left behind (record.json: the run record)
     r = run_py(f"from brainvla_jax import outputs\noutputs.hold_dir({str(d)!r}); print('ok')")
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
 
@@ -188,7 +188,7 @@ def test_stale_run_json_lock_of_a_killed_run_is_removed(tmp_path, capsys):
     (d / "notes.txt").write_text("mine")
     rd = rundir.prepare_run_dir(d, rundir.fingerprint("test", seed=0), resume=False)
     assert "removed 1 leftover(s) of a killed run: .run.json.lock" in capsys.readouterr().err
-    assert sorted(p.name for p in d.iterdir()) == ["notes.txt", "run.json"]
+    assert sorted(p.name for p in d.iterdir()) == ["notes.txt", "record.json", "run.json"]
     assert json.loads((d / "run.json").read_text())["run_id"] == rd.run_id and (d / "notes.txt").read_text() == "mine"
 
 
