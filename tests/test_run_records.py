@@ -174,9 +174,10 @@ def test_cli_logger_flag_sets_the_loggers_of_the_process(monkeypatch):
 
     from brainvla_jax.cli import app
 
-    monkeypatch.delenv(loggers.ENV, raising=False)
+    # setenv records the variable's original state, so teardown restores it even though the CLI writes
+    # os.environ directly (a delenv at the end would *restore* the CLI's value and leak it into later tests)
+    monkeypatch.setenv(loggers.ENV, "auto")
     bad = CliRunner().invoke(app, ["--logger", "tensorbord", "synth", "--help"])
     assert bad.exit_code == 2 and "Did you mean 'tensorboard'" in bad.output
     ok = CliRunner().invoke(app, ["--logger", "wandb,tensorboard", "synth", "--help"])
     assert ok.exit_code == 0 and loggers.requested() == ["wandb", "tensorboard"]
-    monkeypatch.delenv(loggers.ENV)
