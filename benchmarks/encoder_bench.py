@@ -403,10 +403,12 @@ def main(argv=None):
     rows = []
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
         rows.append(jax_rows(name, inp, args))
+        print(json.dumps(rows[-1], default=str), file=sys.stderr, flush=True)  # a time-out keeps the rows so far
         if not args.skip_torch and name != "paper-encoder":
             r = torch_rows(name, inp, args)
             if r is not None:
                 rows.append(r)
+                print(json.dumps(r, default=str), file=sys.stderr, flush=True)
     print(markdown(rows, args))
     if args.out:
         with open(args.out, "w") as f:

@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from brainvla_jax.envs import core, d1_hand, d2_fingers  # noqa: E402
+from brainvla_jax.envs import d1_hand, d2_fingers, registry  # noqa: E402
 from brainvla_jax.envs import render as R  # noqa: E402
 from brainvla_jax.envs import render_params as RP  # noqa: E402
 from brainvla_jax.envs import sim  # noqa: E402
@@ -75,13 +75,13 @@ def bench_jax(scene, B, queries, reps, render_chunk, dev, rng):
     D = 7 if scene == "d1" else 2
     actions = jax.device_put(jnp.asarray(rng.normal(0, 0.02, (B, queries, CHUNK, D)), jnp.float32), dev)
     for mode in ("kinematic", "actuated"):
-        p = core.make_params(scene, mode)
-        states = jax.device_put(jax.jit(jax.vmap(core.reset, in_axes=(None, 0)))(p, _inits(scene, B, rng)), dev)
+        p = registry.make_params(scene, mode)
+        states = jax.device_put(jax.jit(jax.vmap(registry.reset, in_axes=(None, 0)))(p, _inits(scene, B, rng)), dev)
 
         def run(p, s, a):
             def per_world(s, a):
                 def q(s, ac):
-                    s, _ = core.step_chunk(p, s, ac)
+                    s, _ = registry.step_chunk(p, s, ac)
                     return s, ()
 
                 return jax.lax.scan(q, s, a)[0]

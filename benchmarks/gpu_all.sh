@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One GPU call: every benchmark of issue #16, each under its own time limit (the call has 600 s).
-# Needs .whl/ (mujoco, mujoco-mjx and friends, bench_h1.h5) and .gl/ (EGL loaders) carried; see docs/benchmarks.md.
+# Needs .whl/ (mujoco, mujoco-mjx and friends, bench_h1.h5, bench_m2.h5) and .gl/ (EGL loaders) carried; see docs/benchmarks.md.
 # Results: $OUT/gpu_results.tgz (every log and JSON; the device returns at most 8 files).
 set -o pipefail
 for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
@@ -11,10 +11,13 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl XLA_PYTHON_CLI
 R=${OUT:-/tmp/out}/r; mkdir -p "$R"
 { date -u; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; nproc; python3 --version; } | tee "$R/machine.txt"
 python3 -c "import jax, mujoco, flax, torch, transformers, timm, peft; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'flax', flax.__version__, 'torch', torch.__version__, 'transformers', transformers.__version__, 'timm', timm.__version__, 'peft', peft.__version__)" 2>&1 | tee -a "$R/machine.txt"
-f() { n=$1; t=$2; shift 2; echo "== $n ($(date -u +%T))"; timeout "$t" "$@" 2>&1 | grep -v "Failed to import" > "$R/$n.log"; echo "rc=$?"; tail -n "${TAIL:-14}" "$R/$n.log"; }
-f vla 150 python3 benchmarks/vla_bench.py --out "$R/vla.json"
-f env 100 python3 benchmarks/env_bench.py --scenes d1,d2 --batches 64,512,4096 --reps 3 --renderer-frames 300 --out "$R/env.json"
-f rollout 90 python3 benchmarks/rollout_bench.py --store .whl/bench_h1.h5 --batches ${ROLL_BATCHES:-256,1024,4096} --queries 16 --cpu-worlds 128 --out "$R/rollout.json"
-f enc 70 python3 benchmarks/encoder_bench.py --out "$R/enc.json"
-f rollvla 130 python3 benchmarks/rollout_bench.py --store .whl/bench_h1.h5 --batches 256 --queries 16 --encoder paper --torch-policy paper --torch-batches 16,64 --cpu-worlds 16 --out "$R/rollout_vla.json"
+# ONLY="env enc" T_ENC=150 bash benchmarks/gpu_all.sh runs a subset with its own limits (a re-run of what timed
+# out); default: all, under the limits below
+f() { n=$1; t=$2; shift 2; [ -n "$ONLY" ] && [[ " $ONLY " != *" $n "* ]] && return 0; echo "== $n ($(date -u +%T))"; timeout "$t" "$@" 2>&1 | grep -v "Failed to import" > "$R/$n.log"; echo "rc=$?"; tail -n "${TAIL:-14}" "$R/$n.log"; }
+f vla ${T_VLA:-140} python3 benchmarks/vla_bench.py --out "$R/vla.json"
+f env ${T_ENV:-90} python3 benchmarks/env_bench.py --scenes d1,d2 --batches ${ENV_BATCHES:-64,512,4096} --reps 3 --renderer-frames ${ENV_FRAMES:-300} --out "$R/env.json"
+f rollout ${T_ROLLOUT:-90} python3 benchmarks/rollout_bench.py --store .whl/bench_h1.h5 --batches ${ROLL_BATCHES:-256,1024,4096} --queries 16 --cpu-worlds 128 --out "$R/rollout.json"
+f enc ${T_ENC:-70} python3 benchmarks/encoder_bench.py --out "$R/enc.json"
+f rollvla ${T_ROLLVLA:-110} python3 benchmarks/rollout_bench.py --store .whl/bench_h1.h5 --batches 256 --queries 16 --encoder paper --torch-policy paper --torch-batches 16,64 --cpu-worlds 16 --out "$R/rollout_vla.json"
+f sweep ${T_SWEEP:-60} python3 benchmarks/sweep_bench.py --ks ${SWEEP_KS:-1,4,8} --steps ${SWEEP_STEPS:-30} --store .whl/bench_m2.h5 --json "$R/sweep.json"
 tar -C "$R/.." -czf "${OUT:-/tmp/out}/gpu_results.tgz" r && rm -rf "$R"

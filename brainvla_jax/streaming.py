@@ -23,11 +23,12 @@ whose evaluator imports torch) live in ``vla_bridge.falcon``.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from brainvla_jax import bundles
 
 BIN = 0.02
 WINDOW_BINS = 50  # 1 s of 20 ms bins
@@ -115,57 +116,6 @@ class StreamDecoder:
             np.zeros((0, self.out_dim), np.float32)
 
 
-def _write_meta(d: Path, meta: dict):
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "decoder.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
-
-
-def read_meta(d: str | Path) -> dict:
-    """``decoder.json`` of a decoder bundle (ValueError naming the file when missing)."""
-    p = Path(d) / "decoder.json"
-    if not p.is_file():
-        raise ValueError(f"{d}: not a decoder bundle (expected {p.name}; found "
-                         f"{sorted(x.name for x in Path(d).iterdir()) if Path(d).is_dir() else 'no directory'}). "
-                         "Write one with <Decoder>.save(dir).")
-    return json.loads(p.read_text())
-
-
-def _save_arrays(path: Path, arrays: dict[str, np.ndarray]):
-    from safetensors.numpy import save_file
-
-    save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(path))
-
-
-def _load_arrays(path: Path) -> dict[str, np.ndarray]:
-    from safetensors.numpy import load_file
-
-    return load_file(str(path))
-
-
-def _tree_arrays(tree) -> dict[str, np.ndarray]:
-    import jax
-
-    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {jax.tree_util.keystr(k): np.asarray(v) for k, v in flat}
-
-
-def _restore_tree(like, arrays: dict[str, np.ndarray], what: str):
-    import jax
-    import jax.numpy as jnp
-
-    flat, treedef = jax.tree_util.tree_flatten_with_path(like)
-    leaves = []
-    for k, v in flat:
-        key = jax.tree_util.keystr(k)
-        if key not in arrays:
-            raise ValueError(f"{what}: weight {key} missing from the bundle (found {len(arrays)} arrays).")
-        a = arrays[key]
-        if tuple(a.shape) != tuple(np.shape(v)):
-            raise ValueError(f"{what}: weight {key} has shape {a.shape}, the config expects {np.shape(v)}.")
-        leaves.append(jnp.asarray(a, dtype=jnp.asarray(v).dtype))
-    return jax.tree_util.tree_unflatten(treedef, leaves)
-
-
 # ----------------------------------------------------------------------------------------------- Wiener
 
 
@@ -206,10 +156,10 @@ class WienerStream(StreamDecoder):
     def save(self, d: str | Path) -> Path:
         d = Path(d)
         m = self.model
-        _write_meta(d, dict(kind=self.kind, n_units=self.n_units, out_dim=self.out_dim, n_lags=m.n_lags,
+        bundles.write_meta(d, dict(kind=self.kind, n_units=self.n_units, out_dim=self.out_dim, n_lags=m.n_lags,
                             smooth_sigma=m.smooth_sigma, alpha=m.alpha, zscore_fit=m.zscore,
                             normalisation="pooled training-session statistics (causal)"))
-        _save_arrays(d / "weights.safetensors", dict(W=np.asarray(m.W), b=np.asarray(m.b),
+        bundles.save_arrays(d / "weights.safetensors", dict(W=np.asarray(m.W), b=np.asarray(m.b),
                                                      alphas=np.asarray(m.alphas), cv_scores=np.asarray(m.cv_scores),
                                                      train_mean=np.asarray(m.train_mean),
                                                      train_std=np.asarray(m.train_std),
@@ -220,7 +170,7 @@ class WienerStream(StreamDecoder):
     def load(cls, d: str | Path) -> "WienerStream":
         from brainvla_jax.baselines.wiener import WienerModel
 
-        meta, a = read_meta(d), _load_arrays(Path(d) / "weights.safetensors")
+        meta, a = bundles.read_meta(d), bundles.load_arrays(Path(d) / "weights.safetensors")
         model = WienerModel(W=a["W"], b=a["b"], alphas=a["alphas"], cv_scores=a["cv_scores"],
                             train_mean=a["train_mean"], train_std=a["train_std"], alpha=float(meta["alpha"]),
                             n_lags=int(meta["n_lags"]), smooth_sigma=float(meta["smooth_sigma"]),
@@ -268,13 +218,13 @@ class LSTMStream(StreamDecoder):
         import dataclasses
 
         d = Path(d)
-        _write_meta(d, dict(kind=self.kind, n_units=self.n_units, out_dim=self.out_dim,
+        bundles.write_meta(d, dict(kind=self.kind, n_units=self.n_units, out_dim=self.out_dim,
                             config=dataclasses.asdict(self.state.cfg),
                             normalisation="pooled training-session statistics (causal)"))
-        arrays = {f"params{k}": v for k, v in _tree_arrays(self.state.params).items()}
+        arrays = {f"params{k}": v for k, v in bundles.tree_arrays(self.state.params).items()}
         arrays.update(y_mean=np.asarray(self.state.y_mean), y_scale=np.asarray(self.state.y_scale).reshape(1),
                       mean=self.mean, std=self.std)
-        _save_arrays(d / "weights.safetensors", arrays)
+        bundles.save_arrays(d / "weights.safetensors", arrays)
         return d
 
     @classmethod
@@ -284,10 +234,10 @@ class LSTMStream(StreamDecoder):
 
         from brainvla_jax.baselines.lstm import LSTMConfig, LSTMDecoder, LSTMState
 
-        meta, a = read_meta(d), _load_arrays(Path(d) / "weights.safetensors")
+        meta, a = bundles.read_meta(d), bundles.load_arrays(Path(d) / "weights.safetensors")
         cfg = LSTMConfig(**meta["config"])
         gd, params = nnx.split(LSTMDecoder(meta["n_units"], meta["out_dim"], cfg.hidden, cfg.layers, nnx.Rngs(0)))
-        params = _restore_tree(params, {k[len("params"):]: v for k, v in a.items() if k.startswith("params")},
+        params = bundles.restore_tree(params, {k[len("params"):]: v for k, v in a.items() if k.startswith("params")},
                                f"{d} (LSTM)")
         st = LSTMState(params=params, y_mean=jnp.asarray(a["y_mean"]), y_scale=jnp.asarray(a["y_scale"][0]),
                        graphdef=gd, cfg=cfg)
@@ -339,12 +289,12 @@ class POYOStream(StreamDecoder):
         from flax import nnx
 
         d = Path(d)
-        _write_meta(d, dict(kind=self.kind, n_units=self.n_units, out_dim=self.out_dim,
-                            config=_poyo_config_dict(self.model.cfg),
+        bundles.write_meta(d, dict(kind=self.kind, n_units=self.n_units, out_dim=self.out_dim,
+                            config=bundles.poyo_config_dict(self.model.cfg),
                             normalisation="none (spike tokens); targets scaled by the training velocity std"))
-        arrays = {f"params{k}": v for k, v in _tree_arrays(nnx.state(self.model, nnx.Param)).items()}
+        arrays = {f"params{k}": v for k, v in bundles.tree_arrays(nnx.state(self.model, nnx.Param)).items()}
         arrays["scale"] = self.scale
-        _save_arrays(d / "weights.safetensors", arrays)
+        bundles.save_arrays(d / "weights.safetensors", arrays)
         return d
 
     @classmethod
@@ -353,41 +303,14 @@ class POYOStream(StreamDecoder):
 
         from brainvla_jax.baselines.poyo import POYOReadout
 
-        meta, a = read_meta(d), _load_arrays(Path(d) / "weights.safetensors")
-        cfg = _poyo_config_from_dict(meta["config"])
+        meta, a = bundles.read_meta(d), bundles.load_arrays(Path(d) / "weights.safetensors")
+        cfg = bundles.poyo_config_from_dict(meta["config"])
         model = POYOReadout(cfg, nnx.Rngs(0))
         params = nnx.state(model, nnx.Param)
-        params = _restore_tree(params, {k[len("params"):]: v for k, v in a.items() if k.startswith("params")},
+        params = bundles.restore_tree(params, {k[len("params"):]: v for k, v in a.items() if k.startswith("params")},
                                f"{d} (POYO)")
         nnx.update(model, params)
         return cls(model, a["scale"], meta["n_units"])
-
-
-def _poyo_config_dict(cfg) -> dict:
-    import dataclasses
-
-    return dataclasses.asdict(cfg)
-
-
-def _poyo_config_from_dict(d: dict):
-    from brainvla_jax.baselines.poyo import POYOConfig
-
-    enc = encoder_config_from_dict(d["encoder"])
-    return POYOConfig(encoder=enc, out_dim=int(d["out_dim"]), n_queries=int(d["n_queries"]), bin=float(d["bin"]))
-
-
-def encoder_config_from_dict(d: dict):
-    """An :class:`EncoderConfig` from ``dataclasses.asdict`` output (JSON lists back to tuples)."""
-    import dataclasses
-
-    from brainvla_jax.encoder.model import EncoderConfig
-
-    kw = {}
-    for f in dataclasses.fields(EncoderConfig):
-        if f.name in d:
-            v = d[f.name]
-            kw[f.name] = tuple(v) if isinstance(v, list) else v
-    return EncoderConfig(**kw)
 
 
 STREAMS: dict[str, Any] = {"wiener": WienerStream, "lstm": LSTMStream, "poyo": POYOStream}
@@ -395,7 +318,7 @@ STREAMS: dict[str, Any] = {"wiener": WienerStream, "lstm": LSTMStream, "poyo": P
 
 def load_stream(d: str | Path) -> StreamDecoder:
     """Any baseline bundle written by ``<Stream>.save(dir)`` (kind read from ``decoder.json``)."""
-    kind = read_meta(d).get("kind")
+    kind = bundles.read_meta(d).get("kind")
     if kind not in STREAMS:
         raise ValueError(f"{d}: decoder kind {kind!r} is not a JAX baseline; expected one of {sorted(STREAMS)} "
                          "(BrainVLA bundles load with vla_bridge.falcon.BrainVLADecoder.from_pretrained).")

@@ -15,7 +15,7 @@ import pytest
 
 pytest.importorskip("falcon_challenge", reason="tests need falcon-challenge==1.0.2 (scripts/setup.sh --test)")
 
-from brainvla_jax import streaming  # noqa: E402
+from brainvla_jax import bundles, streaming  # noqa: E402
 from brainvla_jax.config import get_pipeline  # noqa: E402
 from brainvla_jax.data import falcon as ffalcon  # noqa: E402
 from brainvla_jax.data import splits  # noqa: E402
@@ -176,7 +176,7 @@ def test_falcon_evaluator_scores_our_baselines(h1_data, kind, tmp_path):
     again = falcon.load_decoder(dec.save(tmp_path / kind), batch_size=1)
     assert type(again) is type(dec) and again.dataset == "h1"
     np.testing.assert_allclose(again.stream.decode(counts), stream.decode(counts), atol=1e-6)
-    meta = streaming.read_meta(tmp_path / kind)
+    meta = bundles.read_meta(tmp_path / kind)
     assert meta["kind"] == kind and "training" in meta["normalisation"]
 
 

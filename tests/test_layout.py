@@ -63,12 +63,7 @@ MAX_FUNCTION_LINES = 80
 LONG_MARKER = "# long:"
 #: over the limits today in code other helpers are changing (issue 10); each entry must still be over its limit,
 #: so an entry that is no longer needed fails here and gets removed
-PENDING = {
-    "brainvla_jax/baselines/wiener.py::fit_wiener": "being split with the baselines' causal normalisation",
-    "brainvla_jax/streaming.py": "501 lines; being changed with the baselines' causal normalisation",
-    "brainvla_jax/train/run.py::run_loop": "its reason is in its docstring ('One function on purpose'); "
-                                          "give it a '# long:' line when train/run.py is next edited",
-}
+PENDING: dict[str, str] = {}
 
 
 def _has_long_reason(lines: list[str], fn: ast.AST) -> bool:

@@ -33,7 +33,8 @@ from torch import nn
 
 from vla_bridge.config import VLAConfig, from_hf_config, to_hf_config
 from vla_bridge.oft import OFTPolicyModel, apply_lora
-from vla_bridge.openvla_dir import (INDEX_NAME, STATS_NAME, LoadedVLA, from_file_key, list_keys, load_backbone_weights_,
+from vla_bridge.openvla_dir import (INDEX_NAME, STATS_NAME, LoadedVLA, from_file_key, key_problems, list_keys,
+                                    load_backbone_weights_,
                                     load_dataset_statistics, load_openvla_dir, read_json, save_backbone,
                                     save_dataset_statistics, to_file_key)
 from vla_bridge.prismatic import DINO_MEAN, DINO_STD, SIGLIP_MEAN, SIGLIP_STD
@@ -88,17 +89,9 @@ def _load_module_strict(module: nn.Module, sd: Mapping[str, torch.Tensor], what:
     """Strict load with a listing error; ``assign`` (meta-built modules) replaces the tensors, otherwise they are
     copied in place (keeps Parameter identity, e.g. for an optimizer built beforehand)."""
     own = module.state_dict()
-    missing = set(own) - set(sd)
-    unexpected = set(sd) - set(own)
-    bad = [f"{k} (file {tuple(sd[k].shape)}, model {tuple(own[k].shape)})" for k in set(own) & set(sd)
-           if tuple(sd[k].shape) != tuple(own[k].shape)]
-    problems = []
-    if missing:
-        problems.append(f"missing keys: {list_keys(missing)}")
-    if unexpected:
-        problems.append(f"unexpected keys: {list_keys(unexpected)}")
-    if bad:
-        problems.append(f"mis-shaped keys: {list_keys(bad)}")
+    problems = key_problems(set(own) - set(sd), set(sd) - set(own),
+                            [f"{k} (file {tuple(sd[k].shape)}, model {tuple(own[k].shape)})"
+                             for k in set(own) & set(sd) if tuple(sd[k].shape) != tuple(own[k].shape)])
     if problems:
         raise ValueError(f"{what}: " + "; ".join(problems) + ".")
     module.load_state_dict(sd, strict=True, assign=assign)
@@ -187,15 +180,10 @@ def load_lora_adapter_(model: OFTPolicyModel, directory: str | os.PathLike, devi
         raise ValueError(f"LoRA adapter {str(f)!r} targets modules the model lacks: {list_keys(absent)}.")
     apply_lora(model, rank=int(ac.get("r", model.cfg.lora_rank)), alpha=int(ac.get("lora_alpha", 16)),
                dropout=float(ac.get("lora_dropout", 0.0)), targets=sorted(targets))
-    own = set(_lora_state_dict(model))
-    problems = []
-    if own - set(sd):
-        problems.append(f"missing keys: {list_keys(own - set(sd))}")
     cur = {k: v.shape for k, v in _lora_state_dict(model).items()}
-    mis = [f"{k} (file {tuple(v.shape)}, model {tuple(cur[k])})" for k, v in sd.items()
-           if k in cur and tuple(v.shape) != tuple(cur[k])]
-    if mis:
-        problems.append(f"mis-shaped keys: {list_keys(mis)}")
+    problems = key_problems(set(cur) - set(sd), (), [f"{k} (file {tuple(v.shape)}, model {tuple(cur[k])})"
+                                                    for k, v in sd.items()
+                                                    if k in cur and tuple(v.shape) != tuple(cur[k])])
     if problems:
         raise ValueError(f"LoRA adapter {str(f)!r}: " + "; ".join(problems) + ".")
     if dtype is not None:

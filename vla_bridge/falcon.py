@@ -26,7 +26,7 @@ import numpy as np
 from falcon_challenge.config import FalconConfig, FalconTask
 from falcon_challenge.interface import BCIDecoder
 
-from brainvla_jax import streaming
+from brainvla_jax import bundles, streaming
 
 TASKS = {"h1": FalconTask.h1, "m2": FalconTask.m2}
 
@@ -58,14 +58,14 @@ class StreamingDecoder(BCIDecoder):
 
     def save(self, d: str | Path) -> Path:
         d = self.stream.save(d)
-        meta = streaming.read_meta(d)
+        meta = bundles.read_meta(d)
         meta["dataset"] = self.dataset
         (Path(d) / "decoder.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
         return Path(d)
 
     @classmethod
     def from_pretrained(cls, d: str | Path, batch_size: int = 1) -> "StreamingDecoder":
-        meta = streaming.read_meta(d)
+        meta = bundles.read_meta(d)
         want = cls.stream_cls.kind
         if want and meta.get("kind") != want:
             raise ValueError(f"{d}: a {meta.get('kind')!r} bundle, not {want!r}; load it with "
@@ -90,7 +90,7 @@ DECODERS = {"wiener": WienerDecoder, "lstm": LSTMDecoder, "poyo": POYODecoder}
 
 def load_decoder(d: str | Path, batch_size: int = 1) -> BCIDecoder:
     """Any bundle written by ``save(dir)``: the baselines' or BrainVLA's (``decoder.json`` names the kind)."""
-    kind = streaming.read_meta(d).get("kind")
+    kind = bundles.read_meta(d).get("kind")
     if kind == "brainvla":
         from vla_bridge.falcon_brainvla import BrainVLADecoder
 
@@ -264,7 +264,7 @@ def falcon_eval(decoder: str, data: str | Path, split: str, dataset: str = "h1",
         raise ValueError(f"--decoder must be one of {sorted(DECODERS) + ['brainvla']}; got {decoder!r}.")
     if bundle is not None:
         dec = load_decoder(bundle, batch_size)
-        kind = streaming.read_meta(bundle).get("kind")
+        kind = bundles.read_meta(bundle).get("kind")
         if kind != decoder:
             raise ValueError(f"--bundle {bundle} holds a {kind!r} decoder, not {decoder!r}.")
         dataset = dec.dataset

@@ -35,7 +35,7 @@ import numpy as np
 from falcon_challenge.config import FalconConfig
 from falcon_challenge.interface import BCIDecoder
 
-from brainvla_jax import streaming
+from brainvla_jax import bundles, streaming
 from vla_bridge.falcon import _task
 
 KIND = "brainvla"
@@ -250,8 +250,8 @@ class BrainVLADecoder(BCIDecoder):
             from vla_bridge import checkpoint as vck
 
             vck.save_dataset_statistics(d / "policy", self._stats)
-        streaming._save_arrays(d / "encoder.safetensors", {f"params{k}": v for k, v in
-                                                           streaming._tree_arrays(self.enc_params).items()})
+        bundles.save_arrays(d / "encoder.safetensors", {f"params{k}": v for k, v in
+                                                           bundles.tree_arrays(self.enc_params).items()})
         meta = dict(kind=KIND, dataset=self.dataset, n_units=self.n_units, out_dim=7 if self.dataset == "h1" else 2,
                     encoder=dataclasses.asdict(self.encoder_config), scene=self.scene, init=self.init,
                     preset=self.preset, chunk=self.chunk, max_spikes=self.max_spikes,
@@ -271,14 +271,14 @@ class BrainVLADecoder(BCIDecoder):
         from vla_bridge import stages
 
         d = Path(d)
-        meta = streaming.read_meta(d)
+        meta = bundles.read_meta(d)
         if meta.get("kind") != KIND:
             raise ValueError(f"{d}: a {meta.get('kind')!r} bundle, not a BrainVLA one; load it with "
                              "vla_bridge.falcon.load_decoder.")
-        ecfg = streaming.encoder_config_from_dict(meta["encoder"])
+        ecfg = bundles.encoder_config_from_dict(meta["encoder"])
         gd, p, rest = nnx.split(SpikeEncoder(ecfg, nnx.Rngs(0)), nnx.Param, ...)
-        p = streaming._restore_tree(p, {k[len("params"):]: v for k, v in
-                                        streaming._load_arrays(d / "encoder.safetensors").items()}, f"{d} (encoder)")
+        p = bundles.restore_tree(p, {k[len("params"):]: v for k, v in
+                                        bundles.load_arrays(d / "encoder.safetensors").items()}, f"{d} (encoder)")
         stats = vck.load_dataset_statistics(d / "policy" / "dataset_statistics.json")
         scene_name = {"h1": "d1", "m2": "d2"}[meta["dataset"]]
         policy = stages.load_frozen_policy(d / "policy", stats, scene_name, meta.get("conditioning", "neural"))

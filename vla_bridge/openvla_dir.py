@@ -46,9 +46,17 @@ def from_file_key(key: str) -> str:
 
 
 def list_keys(keys, n: int = 12) -> str:
+    """The first ``n`` of ``keys`` (sorted), comma-separated, with a "(+k more)" tail."""
     keys = sorted(keys)
     more = f" … (+{len(keys) - n} more)" if len(keys) > n else ""
     return ", ".join(keys[:n]) + more
+
+
+def key_problems(missing=(), unexpected=(), misshaped=()) -> list[str]:
+    """The parts of a state-dict mismatch report ("missing keys (n): …", "unexpected keys (n): …", "mis-shaped
+    keys (n): k (file shape, model shape)"), empty when everything matches; the one wording of every loader."""
+    parts = [("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)]
+    return [f"{name} keys ({len(keys)}): {list_keys(keys)}" for name, keys in parts if keys]
 
 
 def read_json(path: Path, what: str) -> dict:
@@ -156,14 +164,7 @@ def load_backbone_weights_(vla: nn.Module, directory: str | os.PathLike, device=
         res = vla.load_state_dict(part, strict=False, assign=True)
         if res.unexpected_keys:  # cannot happen (filtered above); keep the check honest
             unexpected += list(res.unexpected_keys)
-    missing = set(expected) - seen
-    problems = []
-    if missing:
-        problems.append(f"missing keys ({len(missing)}): {list_keys(missing)}")
-    if unexpected:
-        problems.append(f"unexpected keys ({len(unexpected)}): {list_keys(unexpected)}")
-    if misshaped:
-        problems.append(f"mis-shaped keys ({len(misshaped)}): {list_keys(misshaped)}")
+    problems = key_problems(set(expected) - seen, unexpected, misshaped)
     if problems:
         raise ValueError(f"checkpoint {str(d)!r} does not match the model built from its config.json: "
                          + "; ".join(problems) + ". Check timm_model_ids/text_config, or the shard files.")

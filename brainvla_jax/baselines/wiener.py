@@ -162,6 +162,44 @@ def _r2_from_stats(st, W, b):
     return float(np.mean(np.where(sse == 0, 1.0, 0.0)))
 
 
+def _cv_pieces(feats, sessions, n_lags: int, cv_folds: int, chunk: int) -> tuple[list[dict], int]:
+    """Sufficient statistics of the CV pieces and the number of folds k: whole sessions (k = min(cv_folds,
+    sessions)), or, with a single session, k contiguous time blocks of its fitted rows (ours)."""
+    pieces = []
+    if len(sessions) >= 2:
+        for z, (_, v, m) in zip(feats, sessions):
+            pieces.append(_suff_stats(z, v, np.flatnonzero(m), n_lags, chunk))
+        k = min(cv_folds, len(pieces))
+    else:
+        z, (_, v, m) = feats[0], sessions[0]
+        rows = np.flatnonzero(m)
+        k = max(2, min(cv_folds, len(rows) // max(10 * n_lags, 1)))
+        for r in np.array_split(rows, k):
+            pieces.append(_suff_stats(z, v, r, n_lags, chunk))
+    if sum(p["n"] for p in pieces) < 2:
+        raise ValueError("fewer than 2 usable training bins (mask & finite velocity): nothing to fit.")
+    return pieces, k
+
+
+def _cv_scores(pieces: list[dict], total: dict, k: int, alphas: np.ndarray) -> np.ndarray:
+    """Mean held-out variance-weighted R² per alpha over the folds (piece i in fold i mod k); folds whose held-out
+    or training part has < 2 bins are left out (all zeros when none is usable)."""
+    fold_of = [i % k for i in range(len(pieces))]
+    scores = np.zeros((k, len(alphas)))
+    counted = np.zeros(k, bool)
+    for f in range(k):
+        held = [p for p, g in zip(pieces, fold_of) if g == f and p["n"] >= 2]
+        tr = total
+        for p in (p for p, g in zip(pieces, fold_of) if g == f):
+            tr = _add(tr, p, -1)
+        if not held or tr["n"] < 2:
+            continue
+        counted[f] = True
+        for j, (W, b) in enumerate(_solve_path(tr, alphas)):
+            scores[f, j] = np.mean([_r2_from_stats(p, W, b) for p in held])
+    return scores[counted].mean(0) if counted.any() else np.zeros(len(alphas))
+
+
 def fit_wiener(
     train: Sequence[tuple],
     n_lags: int = 5,
@@ -211,37 +249,11 @@ def fit_wiener(
     else:
         feats = smoothed
 
-    # CV pieces: whole sessions, or time blocks of a single session.
-    pieces = []
-    if len(sessions) >= 2:
-        for z, (_, v, m) in zip(feats, sessions):
-            pieces.append(_suff_stats(z, v, np.flatnonzero(m), n_lags, chunk))
-        k = min(cv_folds, len(pieces))
-    else:
-        z, (_, v, m) = feats[0], sessions[0]
-        rows = np.flatnonzero(m)
-        k = max(2, min(cv_folds, len(rows) // max(10 * n_lags, 1)))
-        for r in np.array_split(rows, k):
-            pieces.append(_suff_stats(z, v, r, n_lags, chunk))
-    if sum(p["n"] for p in pieces) < 2:
-        raise ValueError("fewer than 2 usable training bins (mask & finite velocity): nothing to fit.")
+    pieces, k = _cv_pieces(feats, sessions, n_lags, cv_folds, chunk)
     total = pieces[0]
     for p in pieces[1:]:
         total = _add(total, p)
-    fold_of = [i % k for i in range(len(pieces))]
-    scores = np.zeros((k, len(alphas)))
-    counted = np.zeros(k, bool)
-    for f in range(k):
-        held = [p for p, g in zip(pieces, fold_of) if g == f and p["n"] >= 2]
-        tr = total
-        for p in (p for p, g in zip(pieces, fold_of) if g == f):
-            tr = _add(tr, p, -1)
-        if not held or tr["n"] < 2:
-            continue
-        counted[f] = True
-        for j, (W, b) in enumerate(_solve_path(tr, alphas)):
-            scores[f, j] = np.mean([_r2_from_stats(p, W, b) for p in held])
-    cv = scores[counted].mean(0) if counted.any() else np.zeros(len(alphas))
+    cv = _cv_scores(pieces, total, k, alphas)
     best = int(np.argmax(cv))
     (W, b), = _solve_path(total, [alphas[best]])
     return WienerModel(

@@ -47,14 +47,14 @@ def ensure_variant_encoder(ctx: cache.Context, ds: str, variant: str) -> tuple[P
     d = _variant_dir(ctx, ds, variant) / "encoder"
     cfg = ctx.cfg(ds)
     want = dict(preset=cfg.name, steps=ctx.steps_c, policy=str(Path(pol).resolve()), objective=objective)
-    if cache._cached(ctx, ds, d, d / "encoder.json", want, f"{variant} stage C encoder"):
+    if cache.cached(ctx, ds, d, d / "encoder.json", want, f"{variant} stage C encoder"):
         return pol, d
     store = cache.ensure_store(ctx, ds)
     t0 = time.time()
     steps = ctx.steps_c or cfg.stage_c_steps
     encoder.stage_c(cfg, store, d, pol, objective=objective, steps=steps, resume=(d / "ckpt").exists(),
                     progress=ctx.progress)
-    cache._write_stamp(d, dict(want, steps=steps, done=True, seconds=round(time.time() - t0, 1)))
+    cache.write_stamp(d, dict(want, steps=steps, done=True, seconds=round(time.time() - t0, 1)))
     cache.log(ctx, f"{ds}: {variant} stage C ({objective}, {steps} steps) in {time.time() - t0:.1f} s")
     return pol, d
 
@@ -96,8 +96,8 @@ def variant_result(ctx: cache.Context, ds: str, variant: str) -> dict:
     cfg = ctx.cfg(ds)
     store_path = cache.ensure_store(ctx, ds)
     f = _variant_dir(ctx, ds, variant) / "rollout.json"
-    key = dict(preset=cfg.name, max_test_episodes=cfg.max_test_episodes, store_mtime=cache._mtime(store_path),
-               encoder_mtime=cache._mtime(Path(enc) / "encoder.json"), policy=str(Path(pol).resolve()))
+    key = dict(preset=cfg.name, max_test_episodes=cfg.max_test_episodes, store_mtime=cache.mtime(store_path),
+               encoder_mtime=cache.mtime(Path(enc) / "encoder.json"), policy=str(Path(pol).resolve()))
     if f.exists():
         d = json.loads(f.read_text())
         if d.get("key") == key:

@@ -4,6 +4,7 @@ and the open-loop replay SR (specs/baselines.md).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -208,44 +209,79 @@ def run_baselines(cfg, store_path, out, which=("wiener", "lstm", "poyo"), progre
     return results
 
 
+@dataclasses.dataclass
+class POYOData:
+    """The POYO baseline's training data and budget (one place: the Table 1 row and every sweep cell)."""
+
+    sampler: object      # StoreSampler over the cell's training rows
+    scale: np.ndarray    # float64 [D], target scale (training std of the cell's rows)
+    val_batches: list    # fixed validation batches (targets in this cell's units)
+    total: int
+    every: int
+
+    def batch(self, step: int) -> dict:
+        return poyo_batch(self.sampler, self.scale, step)
+
+
+def poyo_batch(sampler, scale, step: int, idx: np.ndarray | None = None) -> dict:
+    """The POYO training batch of ``step``: spike tokens, targets in units of the training std (ours), eval mask."""
+    if idx is None:
+        idx = sampler.indices(step)
+    b = sampler.arrays(idx, ("action", "eval_mask"))
+    b.update(sampler.tokens(idx))
+    return dict(unit=b["unit"], time=b["time"], type=b["type"], mask=b["mask"],
+                target=(b["action"] / scale)[:, None, :].astype(np.float32), target_mask=b["eval_mask"][:, None])
+
+
+def poyo_data(store, cfg, fraction: float = 1.0, seed: int = 0, token_len: int | None = None) -> POYOData:
+    """POYO's training sampler (``fraction`` of the training episodes, data order from ``seed``), target scale,
+    fixed validation batches and budget: ``baseline_epochs`` × an epoch (capped at ``baseline_steps_per_epoch``),
+    validated once an epoch, or ``poyo_steps`` validated every ``poyo_eval_every`` (ours: CPU presets' budget
+    from learning curves). ``token_len`` forces one token bucket (vmapped sweep cells share a shape)."""
+    from brainvla_jax.data.samples import StoreSampler
+
+    bs = cfg.poyo_batch_size
+    kw = {} if token_len is None else dict(buckets=(token_len,))
+    train = StoreSampler(store, "train", bs, seed=seed, require_instruction=False, fraction=fraction, **kw)
+    val = StoreSampler(store, "val", bs, seed=1, require_instruction=False, **kw)
+    vel = store.column("bins", "action")
+    scale = np.nanstd(vel[train.data.rows], axis=0) + 1e-8
+    steps_per_epoch = max(1, len(train) // bs)
+    if cfg.baseline_steps_per_epoch is not None:
+        steps_per_epoch = min(steps_per_epoch, cfg.baseline_steps_per_epoch)
+    val_batches = [poyo_batch(val, scale, i) for i in range(min(8, max(1, len(val) // bs)))]
+    total, every = cfg.baseline_epochs * steps_per_epoch, steps_per_epoch
+    if cfg.poyo_steps is not None:  # (ours) CPU presets: a step budget chosen from learning curves
+        total, every = cfg.poyo_steps, min(cfg.poyo_eval_every, cfg.poyo_steps)
+    return POYOData(train, scale, val_batches, total, every)
+
+
+def poyo_model_config(cfg, store):
+    """The POYO readout's config: the preset's encoder widened to the store's units, the dataset's action dim."""
+    from brainvla_jax.baselines import poyo
+
+    D = datasets.get_dataset(store.dataset).action_dim
+    pcfg = poyo.poyo_config(cfg.encoder, out_dim=D)
+    return dataclasses.replace(pcfg, encoder=dataclasses.replace(pcfg.encoder, n_units=max(pcfg.encoder.n_units,
+                                                                                             store.n_units)))
+
+
+
 def _poyo_predict(cfg, store: EpisodeStore, test_sessions, run_dir: Path, progress=True) -> dict:
     """Train the POYO baseline (spike encoder + readout, MSE) and decode every bin of the test sessions."""
-    import dataclasses
-
     import jax
 
     from brainvla_jax.baselines import poyo
     from brainvla_jax.data import windows
-    from brainvla_jax.data.samples import StoreSampler
 
     D = datasets.get_dataset(store.dataset).action_dim
-    pcfg = poyo.poyo_config(cfg.encoder, out_dim=D)
-    pcfg = dataclasses.replace(pcfg, encoder=dataclasses.replace(pcfg.encoder, n_units=max(pcfg.encoder.n_units, store.n_units))) \
-        if hasattr(pcfg.encoder, "n_units") else pcfg
-    bs = cfg.poyo_batch_size
-    train = StoreSampler(store, "train", bs, seed=0, require_instruction=False)
-    val = StoreSampler(store, "val", bs, seed=1, require_instruction=False)
-    vel = store.column("bins", "action")
-    scale = np.nanstd(vel[train.data.rows], axis=0) + 1e-8  # targets in units of the training std (ours)
-
-    def to_batch(s: StoreSampler, step):
-        b = s.batch(step, names=("action", "eval_mask"))
-        return dict(unit=b["unit"], time=b["time"], type=b["type"], mask=b["mask"],
-                    target=(b["action"] / scale)[:, None, :].astype(np.float32),
-                    target_mask=b["eval_mask"][:, None])
-
-    steps_per_epoch = max(1, len(train) // bs)
-    if cfg.baseline_steps_per_epoch is not None:
-        steps_per_epoch = min(steps_per_epoch, cfg.baseline_steps_per_epoch)
-    val_batches = [to_batch(val, i) for i in range(min(8, max(1, len(val) // bs)))]
-    total, every = cfg.baseline_epochs * steps_per_epoch, steps_per_epoch
-    if cfg.poyo_steps is not None:  # (ours) CPU presets: a step budget chosen from learning curves
-        total, every = cfg.poyo_steps, min(cfg.poyo_eval_every, cfg.poyo_steps)
-    tcfg = poyo.POYOTrainConfig(model=pcfg, total_steps=total,
-                                eval_every=every, patience=cfg.baseline_patience,
+    data = poyo_data(store, cfg)
+    scale = data.scale
+    tcfg = poyo.POYOTrainConfig(model=poyo_model_config(cfg, store), total_steps=data.total,
+                                eval_every=data.every, patience=cfg.baseline_patience,
                                 log_path=str(run_dir / "log.csv"), progress=progress)
     run_dir.mkdir(parents=True, exist_ok=True)
-    model, _ = poyo.train_poyo(lambda step: to_batch(train, step), val_batches, tcfg)
+    model, _ = poyo.train_poyo(data.batch, data.val_batches, tcfg)
     fwd = jax.jit(lambda u, t, ty, m: model(u, t, ty, m))
     preds = {}
     for s in test_sessions:

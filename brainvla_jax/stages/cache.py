@@ -89,7 +89,8 @@ def _read_stamp(d: Path) -> dict | None:
     return json.loads(p.read_text()) if p.exists() else None
 
 
-def _write_stamp(d: Path, stamp: dict):
+def write_stamp(d: Path, stamp: dict):
+    """Write the cache stamp (the settings a cached stage was produced with) of the stage folder ``d``."""
     Path(d).mkdir(parents=True, exist_ok=True)
     (Path(d) / STAMP).write_text(json.dumps(stamp, indent=1, default=str))
 
@@ -103,7 +104,8 @@ def _check_stamp(d: Path, have: dict, want: dict, what: str):
                          "or use another --out.")
 
 
-def _mtime(p: Path) -> float:
+def mtime(p: Path) -> float:
+    """Modification time of ``p`` (symlinks resolved), 0.0 when it does not exist: part of cache keys."""
     p = Path(p)
     return p.resolve().stat().st_mtime if p.exists() else 0.0
 
@@ -128,7 +130,7 @@ def ensure_data(ctx: Context, ds: str) -> Path:
         t0 = time.time()
         synthetic.write_synthetic(root, preset=ctx.family, datasets=(ds,), seed=ctx.seed, progress=ctx.progress)
         stamp = dict(synth=ctx.family, seed=ctx.seed, datasets=sorted(set(stamp.get("datasets", [])) | {ds}))
-        _write_stamp(root, stamp)
+        write_stamp(root, stamp)
         log(ctx, f"{ds}: synthetic data ({ctx.family}) in {time.time() - t0:.1f} s")
     return root
 
@@ -168,7 +170,7 @@ def ensure_store(ctx: Context, ds: str) -> Path:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*sessions not found.*")  # small trees hold a subset
         build.build_store(data, ds, p, progress=ctx.progress)
-    _write_stamp(ctx.dir(ds), dict(family=ctx.family, store=True, source=_source(ctx)))
+    write_stamp(ctx.dir(ds), dict(family=ctx.family, store=True, source=_source(ctx)))
     log(ctx, f"{ds}: episode store in {time.time() - t0:.1f} s")
     return p
 
@@ -191,7 +193,7 @@ def preflight(ctx: Context, policies: Sequence[bool] = (True,)):
                              "synthetic data is for --preset debug|tiny.")
 
 
-def _cached(ctx: Context, ds: str, d: Path, marker: Path, want: dict, what: str) -> bool:
+def cached(ctx: Context, ds: str, d: Path, marker: Path, want: dict, what: str) -> bool:
     """Whether the trained stage in ``d`` (complete when ``marker`` exists) can be reused: stamped by these
     runners with the requested settings (other settings: ValueError), or made outside them (adopted)."""
     stamp = _read_stamp(d)
@@ -215,7 +217,7 @@ def ensure_policy(ctx: Context, ds: str, lora: bool = True) -> Path:
     d = ctx.dir(ds) / ("policy" if lora else "policy_heads")
     cfg = ctx.cfg(ds)
     want = dict(preset=cfg.name, lora=lora, steps=ctx.steps_b, base=str(ctx.base) if ctx.base else None)
-    if _cached(ctx, ds, d, d / "final", want, "stage B policy"):
+    if cached(ctx, ds, d, d / "final", want, "stage B policy"):
         return d
     if cfg.vla == "paper" and ctx.base is None:  # fail before building anything
         raise ValueError(f"stage B of {cfg.name} needs --base: a local OpenVLA-7B HF directory (config.json, "
@@ -227,7 +229,7 @@ def ensure_policy(ctx: Context, ds: str, lora: bool = True) -> Path:
     policy.train_policy(cfg, store, d, base=ctx.base, steps=steps, lora=lora, resume=resume, progress=ctx.progress)
     if not (d / "final").exists():
         raise RuntimeError(f"stage B wrote no final checkpoint into {d}")
-    _write_stamp(d, dict(want, steps=steps, done=True, seconds=round(time.time() - t0, 1)))
+    write_stamp(d, dict(want, steps=steps, done=True, seconds=round(time.time() - t0, 1)))
     log(ctx, f"{ds}: stage B ({'LoRA' if lora else 'task heads'}, {steps} steps) in {time.time() - t0:.1f} s")
     return d
 
@@ -243,14 +245,14 @@ def ensure_encoder(ctx: Context, ds: str, policy_dir: Path | None = None) -> Pat
     d = ctx.dir(ds) / "encoder"
     cfg = ctx.cfg(ds)
     want = dict(preset=cfg.name, steps=ctx.steps_c, policy=str(Path(policy_dir).resolve()))
-    if _cached(ctx, ds, d, d / "encoder.json", want, "stage C encoder"):
+    if cached(ctx, ds, d, d / "encoder.json", want, "stage C encoder"):
         return d
     store = ensure_store(ctx, ds)
     t0 = time.time()
     steps = ctx.steps_c or cfg.stage_c_steps
     encoder.stage_c(cfg, store, d, policy_dir, objective="both", steps=steps, resume=(d / "ckpt").exists(),
                     progress=ctx.progress)
-    _write_stamp(d, dict(want, steps=steps, done=True, seconds=round(time.time() - t0, 1)))
+    write_stamp(d, dict(want, steps=steps, done=True, seconds=round(time.time() - t0, 1)))
     log(ctx, f"{ds}: stage C ({steps} steps) in {time.time() - t0:.1f} s")
     return d
 
@@ -273,7 +275,7 @@ def ensure_baselines(ctx: Context, ds: str, which: Sequence[str] = ("wiener", "l
     store = ensure_store(ctx, ds)
     d = ctx.dir(ds) / "baselines"
     cfg = ctx.cfg(ds)
-    key = dict(preset=cfg.name, store=str(Path(store).resolve()), store_mtime=_mtime(store),
+    key = dict(preset=cfg.name, store=str(Path(store).resolve()), store_mtime=mtime(store),
                max_test_episodes=cfg.max_test_episodes)
     stamp = _read_stamp(d) or {}
     if stamp.get("key") != key:
@@ -283,7 +285,7 @@ def ensure_baselines(ctx: Context, ds: str, which: Sequence[str] = ("wiener", "l
         t0 = time.time()
         baselines_stage.run_baselines(cfg, store, d, which=[w], progress=ctx.progress)
         stamp["done"] = sorted(set(stamp["done"]) | {w})
-        _write_stamp(d, stamp)
+        write_stamp(d, stamp)
         log(ctx, f"{ds}: baseline {w} in {time.time() - t0:.1f} s")
     return [json.loads((d / f"{w}.json").read_text()) for w in which]
 
@@ -344,10 +346,10 @@ def ensure_rollouts(ctx: Context, ds: str, variants: Sequence[str] = ("full",), 
     rdir = ctx.dir(ds) / "rollouts" / tag
     pol = Path(policy_dir) / "final" if (Path(policy_dir) / "final").exists() else Path(policy_dir)
     key = dict(preset=cfg.name, split=split, max_test_episodes=cfg.max_test_episodes,
-               store=str(Path(store_path).resolve()), store_mtime=_mtime(store_path),
-               policy=str(pol.resolve()), policy_mtime=_mtime(pol),
+               store=str(Path(store_path).resolve()), store_mtime=mtime(store_path),
+               policy=str(pol.resolve()), policy_mtime=mtime(pol),
                encoder=None if encoder_dir is None else str(Path(encoder_dir).resolve()),
-               encoder_mtime=None if encoder_dir is None else _mtime(Path(encoder_dir) / "encoder.json"))
+               encoder_mtime=None if encoder_dir is None else mtime(Path(encoder_dir) / "encoder.json"))
     key_hash = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     results: dict[str, dict] = {}
     for v in variants:

@@ -2,8 +2,8 @@
 existing single-model trainer (the reference the vmapped path must equal, and the sequential benchmark arm).
 
 - ``poyo``: :class:`brainvla_jax.baselines.poyo.POYOReadout` on ``poyo_mse_loss`` (the spike encoder with
-  the velocity objective), data as ``stages.baselines._poyo_predict`` builds it (``StoreSampler`` over the training
-  split's eval-mask bins, targets in units of the training std), budget as there; single-model trainer:
+  the velocity objective), data and budget from ``stages.baselines.poyo_data`` (the Table 1 row's own:
+  ``StoreSampler`` over the training split's eval-mask bins, targets in units of the training std); single-model trainer:
   :func:`brainvla_jax.baselines.poyo.train_poyo`.
 - ``lstm``: :class:`brainvla_jax.baselines.lstm.LSTMDecoder`, data from ``stages.build.session_arrays`` as
   ``stages.baselines.run_baselines`` builds it; single-model trainer: :func:`brainvla_jax.baselines.lstm.train_lstm`.
@@ -19,8 +19,6 @@ through its own gather indices; targets and normalisation statistics are per cel
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from typing import Sequence
 
 import jax
@@ -28,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from brainvla_jax.sweep import engine
+from brainvla_jax.stages.baselines import POYOData, poyo_batch, poyo_data, poyo_model_config  # noqa: F401 (re-exported)
 
 TOKEN_KEYS = ("unit", "time", "type", "mask")
 
@@ -88,59 +87,6 @@ def _take(shared, idx):
 
 # ------------------------------------------------------------------------------------------------------------
 # POYO: the spike encoder with the velocity (MSE) objective
-
-
-@dataclasses.dataclass
-class POYOData:
-    """One cell's data, exactly as ``stages.baselines._poyo_predict`` builds it (plus ``fraction`` and ``seed``)."""
-
-    sampler: object      # StoreSampler over the cell's training rows
-    scale: np.ndarray    # float64 [D], target scale (training std of the cell's rows)
-    val_batches: list    # fixed validation batches (targets in this cell's units)
-    total: int
-    every: int
-
-    def batch(self, step: int) -> dict:
-        return poyo_batch(self.sampler, self.scale, step)
-
-
-def poyo_batch(sampler, scale, step: int, idx: np.ndarray | None = None) -> dict:
-    """The POYO training batch of ``step`` (``stages.baselines._poyo_predict``'s ``to_batch``)."""
-    if idx is None:
-        idx = sampler.indices(step)
-    b = sampler.arrays(idx, ("action", "eval_mask"))
-    b.update(sampler.tokens(idx))
-    return dict(unit=b["unit"], time=b["time"], type=b["type"], mask=b["mask"],
-                target=(b["action"] / scale)[:, None, :].astype(np.float32), target_mask=b["eval_mask"][:, None])
-
-
-def poyo_data(store, cfg, fraction: float, seed: int, token_len: int | None = None) -> POYOData:
-    """One POYO cell's samplers, target scale, validation batches and budget (``_poyo_predict``'s rules)."""
-    from brainvla_jax.data.samples import StoreSampler
-
-    bs = cfg.poyo_batch_size
-    kw = {} if token_len is None else dict(buckets=(token_len,))
-    train = StoreSampler(store, "train", bs, seed=seed, require_instruction=False, fraction=fraction, **kw)
-    val = StoreSampler(store, "val", bs, seed=1, require_instruction=False, **kw)
-    vel = store.column("bins", "action")
-    scale = np.nanstd(vel[train.data.rows], axis=0) + 1e-8
-    steps_per_epoch = max(1, len(train) // bs)
-    if cfg.baseline_steps_per_epoch is not None:
-        steps_per_epoch = min(steps_per_epoch, cfg.baseline_steps_per_epoch)
-    val_batches = [poyo_batch(val, scale, i) for i in range(min(8, max(1, len(val) // bs)))]
-    total, every = cfg.baseline_epochs * steps_per_epoch, steps_per_epoch
-    if cfg.poyo_steps is not None:
-        total, every = cfg.poyo_steps, min(cfg.poyo_eval_every, cfg.poyo_steps)
-    return POYOData(train, scale, val_batches, total, every)
-
-
-def poyo_model_config(cfg, store):
-    from brainvla_jax.baselines import poyo
-
-    D = 7 if store.dataset == "h1" else 2
-    pcfg = poyo.poyo_config(cfg.encoder, out_dim=D)
-    return dataclasses.replace(pcfg, encoder=dataclasses.replace(pcfg.encoder, n_units=max(pcfg.encoder.n_units,
-                                                                                             store.n_units)))
 
 
 def poyo_train_config(cfg, store, data: POYOData, seed: int):

@@ -358,6 +358,7 @@ def run_loop(init_state, step_fn: HostStepFn, batch_fn: Callable[[int], Any], cf
     Returns:
       ``(final_state, History)``.
     """
+    # long: the order within a step (step, log row, evaluation, checkpoint, prune) is the run-directory contract
     if eval_fn is None and cfg.patience is not None:
         raise ValueError("patience (early stopping) needs an eval_fn.")
     report = report or _stderr
