@@ -110,6 +110,10 @@ class PipelineConfig:
     # a 4x cheaper render and a ~3x shorter VLA sequence, so the whole pipeline fits 2 CPU cores.
     render_size: int = 256
     obs_size: int = 224
+    # What the policy sees: "rendered" frames, or "white" — a constant white image (uint8 255) in stage B's and
+    # stage C's training frames and in every rollout observation (the component ablation's "w/o vision"; all of
+    # them go through ``envs.sim.observe_qpos`` of ``datasets.store_env(store, cfg)``)
+    frames: Literal["rendered", "white"] = "rendered"
 
     def __post_init__(self):
         if self.dataset not in datasets.DATASETS:
@@ -122,6 +126,8 @@ class PipelineConfig:
         if self.baseline_norm not in ("train", "calibration", "session"):
             raise ValueError(f"PipelineConfig.baseline_norm must be 'train', 'calibration' or 'session', got "
                              f"{self.baseline_norm!r}")
+        if self.frames not in ("rendered", "white"):
+            raise ValueError(f"PipelineConfig.frames must be 'rendered' or 'white', got {self.frames!r}")
         for f_ in ("baseline_calib_bins", "stage_b_steps", "stage_b_batch", "stage_c_steps", "stage_c_batch", "rollout_batch"):
             if getattr(self, f_) < 1:
                 raise ValueError(f"PipelineConfig.{f_} must be ≥ 1, got {getattr(self, f_)}")

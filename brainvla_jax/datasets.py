@@ -116,11 +116,12 @@ def store_env(store, cfg=None, **kw):
     """The typed ``envs.Env`` of a store's scene (replaces ``pipeline.StoreEnv.for_store``).
 
     store: an ``EpisodeStore`` (its ``dataset`` and ``pose_map``); cfg: a ``PipelineConfig`` whose
-    ``render_size`` / ``obs_size`` are used unless given in ``kw``; kw: ``envs.make_env`` options.
+    ``render_size`` / ``obs_size`` / ``frames`` are used unless given in ``kw``; kw: ``envs.make_env`` options.
     """
     from brainvla_jax import envs
 
     if cfg is not None:
         kw.setdefault("render_size", cfg.render_size)
         kw.setdefault("obs_size", cfg.obs_size)
+        kw.setdefault("frames", cfg.frames)
     return envs.make_env(get_dataset(store.dataset).scene, pose_map=store.pose_map, **kw)

@@ -2,11 +2,11 @@
 
 Rows (``brainvla_jax.stages.ablation``): BrainVLA; w/o VLA adaptation (stage B without LoRA, a stage C encoder
 trained against that un-adapted policy); w/o language (stage C on the action loss only, λ_align = 0);
-w/o VLA (the lightweight MLP decoder on the same spike tokens, through the sweep). BrainVLA variants are scored
-by causal closed-loop rollouts on the test sessions; the MLP's SR comes from open-loop replay of its decoded
-velocities (D1) or from the decoded velocities (D2). Numbers are mean ± std over test sessions.
-The paper's "w/o vision" row (white images in training and rollouts) is not produced yet (no white-frame
-option in stage C / the rollout env).
+w/o vision (``PipelineConfig.frames = "white"``: white images in stage B and stage C training and in every
+rollout observation); w/o VLA (the lightweight MLP decoder on the same spike tokens, through the sweep).
+BrainVLA variants are scored by causal closed-loop rollouts on the test sessions; the MLP's SR comes from
+open-loop replay of its decoded velocities (D1) or from the decoded velocities (D2). Numbers are mean ± std
+over test sessions.
 
     python -m experiments.component_ablation --preset tiny --out runs/exp
     python -m experiments.component_ablation --preset paper --data /data/falcon --base /models/openvla-7b --out runs/paper
@@ -17,11 +17,11 @@ Writes ``component_ablation.md/.csv/.json/.png``.
 from __future__ import annotations
 
 from brainvla_jax import report
-from brainvla_jax.stages import ablation, cache
+from brainvla_jax.stages import ablation
 from experiments import _common as C
 
 #: The paper's "Component ablation" table rows (order).
-ROWS = ("full", "no_adaptation", "no_language", "no_vla")
+ROWS = ablation.COMPONENTS
 
 
 def parser():
@@ -38,11 +38,11 @@ def run(args) -> list[dict]:
             from brainvla_jax.config import did_you_mean
 
             raise ValueError(f"unknown --variants entry {v!r}: expected {', '.join(ROWS)}.{did_you_mean(v, ROWS)}")
-    cache.preflight(ctx, policies=(True, False) if "no_adaptation" in variants else (True,))
+    ablation.preflight(ctx, variants)
     rows = [ablation.variant_result(ctx, ds, v) for ds in ctx.datasets for v in variants]
     md, _ = report.write_method_table(rows, ctx.out, "component_ablation",
                                       f"Component ablation ({ctx.family} preset; mean ± std over test sessions)",
-                                      ctx.datasets, notes="w/o vision: not produced yet (no white-frame option).")
+                                      ctx.datasets, notes="w/o vision: white frames in stage B, stage C and rollouts.")
     report.method_figure(rows, ctx.datasets, ctx.out / "component_ablation.png", "Component ablation (test sessions)")
     C.finish(ctx, md, dict(rows=rows), "component_ablation")
     return rows

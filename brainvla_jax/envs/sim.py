@@ -3,7 +3,8 @@
 
 ``observe(params, state)`` is the one observation path: ``render.render_state`` (kinematics -> camera/light
 -> ray cast, or the GL backend) then ``render.observation_transform`` (centre crop of ``crop_area`` of the
-image area, resize to ``obs_size``). Rollouts call it per query, ``data.samples.FrameRenderer`` calls
+image area, resize to ``obs_size``); with ``SimParams.frames == "white"`` (the component ablation's
+"w/o vision": white images in training and in rollouts) it is a constant white image (uint8 255) instead. Rollouts call it per query, ``data.samples.FrameRenderer`` calls
 :func:`observe_qpos` for stored GT states, and the ``render`` command draws its frames through it.
 """
 
@@ -26,10 +27,22 @@ class SimParams:
     render: render_params.RenderParams
     obs_size: int = struct.field(pytree_node=False, default=render.OBS_SIZE)
     crop_area: float = struct.field(pytree_node=False, default=render.CROP_AREA)
+    #: "rendered": the scene as the camera sees it; "white": a constant white image (nothing rendered)
+    frames: str = struct.field(pytree_node=False, default="rendered")
+
+
+#: the values of ``SimParams.frames`` / ``PipelineConfig.frames``
+FRAME_MODES = ("rendered", "white")
 
 
 def observe_qpos(params: SimParams, qpos, mocap_pos):
-    """The policy's image of one world at (qpos [nq], mocap_pos [nmocap, 3]): uint8 [obs_size, obs_size, 3]."""
+    """The policy's image of one world at (qpos [nq], mocap_pos [nmocap, 3]): uint8 [obs_size, obs_size, 3].
+
+    The one place every frame a policy sees is made (stage B/C training frames through
+    ``data.samples.FrameRenderer`` and its frame pools, rollout observations through :func:`observe`), so
+    ``params.frames == "white"`` whitens all of them."""
+    if params.frames == "white":
+        return jnp.full((params.obs_size, params.obs_size, 3), 255, jnp.uint8)
     rgb, _ = render.render_qpos_state(params.env, params.render, qpos, mocap_pos)
     return render.observation_transform(rgb, out_size=params.obs_size, area=params.crop_area)
 
@@ -76,12 +89,15 @@ class Env:
 
 def make_env(scene: str, *, pose_map=None, mode: base.Mode = "kinematic", camera: str = "front",
              render_size: int = render_params.RENDER_SIZE, obs_size: int = render.OBS_SIZE,
-             crop_area: float = render.CROP_AREA, backend: str | None = None) -> Env:
+             crop_area: float = render.CROP_AREA, backend: str | None = None, frames: str = "rendered") -> Env:
     """The :class:`Env` of a registered scene.
 
     pose_map: a ``PoseMap`` or (scale [D], offset [D]) for scenes whose pose map is fitted (D1); ignored by
     scenes with a fixed map (D2). backend: the renderer (see ``render_params.scene_render_params``).
+    frames: "rendered" or "white" (every observation a constant white image; :data:`FRAME_MODES`).
     """
+    if frames not in FRAME_MODES:
+        raise ValueError(f"make_env: frames must be one of {', '.join(FRAME_MODES)}, got {frames!r}.")
     sc = registry.get_scene(scene)
     kw = {}
     if sc.fits_pose_map and pose_map is not None:
@@ -92,4 +108,5 @@ def make_env(scene: str, *, pose_map=None, mode: base.Mode = "kinematic", camera
     ep = sc.make_params(mode=mode, **kw)
     rp = render_params.scene_render_params(sc.name, camera=camera, height=render_size, width=render_size,
                                            backend=backend)
-    return Env(scene=sc, params=SimParams(env=ep, render=rp, obs_size=int(obs_size), crop_area=float(crop_area)))
+    return Env(scene=sc, params=SimParams(env=ep, render=rp, obs_size=int(obs_size), crop_area=float(crop_area),
+                                                     frames=frames))

@@ -8,45 +8,98 @@ Variants (:data:`COMPONENTS`):
   (``cache.ensure_policy(lora=False)``, task heads only) — and a stage C encoder trained against it;
 - ``no_language`` (w/o language): stage C on the action loss only (objective "action": λ_align = 0) against the
   LoRA policy;
+- ``no_vision`` (w/o vision): white images in training and in rollouts — the preset with
+  ``PipelineConfig.frames = "white"``: a LoRA stage B policy trained on white frames, a stage C encoder
+  (objective "both") trained against it on white frames, causal rollouts whose every observation is white
+  (all three through ``envs.sim.observe_qpos`` of ``datasets.store_env(store, cfg)``); its own folder, and
+  ``frames`` is in the stage B / stage C run fingerprints, so nothing trained on rendered frames is reused;
 - ``no_vla`` (w/o VLA): the lightweight MLP decoder (:mod:`brainvla_jax.sweep.mlp`) on the same spike tokens,
   trained and scored through the sweep (D1 SR from the open-loop replay of its decoded velocities).
-
-"w/o vision" (white images in stage C training and in rollouts) needs a white-frame option in stage C's
-``FrameRenderer`` and in the rollout env, which do not exist yet; it is not offered here.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from brainvla_jax.stages import build, cache, encoder, rollout
+from brainvla_jax.stages import build, cache, encoder, policy, rollout
 
-COMPONENTS = ("full", "no_adaptation", "no_language", "no_vla")
+#: the paper's "Component ablation" rows, in its table order
+COMPONENTS = ("full", "no_adaptation", "no_language", "no_vision", "no_vla")
 LABELS = {"full": "BrainVLA", "no_adaptation": "w/o VLA adaptation", "no_language": "w/o language",
-          "no_vla": "w/o VLA"}
+          "no_vision": "w/o vision", "no_vla": "w/o VLA"}
 
 
 def _variant_dir(ctx: cache.Context, ds: str, variant: str) -> Path:
     return ctx.dir(ds) / "ablation" / variant
 
 
+def variant_cfg(ctx: cache.Context, ds: str, variant: str):
+    """The PipelineConfig a variant trains and rolls out with: the preset's, with white frames for
+    ``no_vision``."""
+    cfg = ctx.cfg(ds)
+    return dataclasses.replace(cfg, frames="white") if variant == "no_vision" else cfg
+
+
+def ensure_white_policy(ctx: cache.Context, ds: str) -> Path:
+    """The ``no_vision`` stage B policy (LoRA, trained on white frames) in ``OUT/<ds>/ablation/no_vision/policy``
+    (``cache.ensure_policy``'s rules: stamped, reused, an interrupted run resumed)."""
+    cfg = variant_cfg(ctx, ds, "no_vision")
+    d = _variant_dir(ctx, ds, "no_vision") / "policy"
+    _need_base(ctx, cfg, d)
+    want = dict(preset=cfg.name, lora=True, steps=ctx.steps_b, base=str(ctx.base) if ctx.base else None,
+                frames=cfg.frames)
+    if cache._cached(ctx, ds, d, d / "final", want, "no_vision stage B policy"):
+        return d
+    store = cache.ensure_store(ctx, ds)
+    t0 = time.time()
+    steps = ctx.steps_b or cfg.stage_b_steps
+    policy.train_policy(cfg, store, d, base=ctx.base, steps=steps, lora=True, resume=any(d.glob("checkpoint-*")),
+                        progress=ctx.progress)
+    if not (d / "final").exists():
+        raise RuntimeError(f"stage B wrote no final checkpoint into {d}")
+    cache._write_stamp(d, dict(want, steps=steps, done=True, seconds=round(time.time() - t0, 1)))
+    cache.log(ctx, f"{ds}: no_vision stage B (white frames, {steps} steps) in {time.time() - t0:.1f} s")
+    return d
+
+
+def _need_base(ctx: cache.Context, cfg, d: Path):
+    """Paper presets train the white-frame stage B from a local OpenVLA-7B (--base) unless it is cached."""
+    if cfg.vla == "paper" and ctx.base is None and not (d / "final").exists():
+        raise ValueError(f"{cfg.name}: the w/o vision row trains its own stage B (on white frames) and needs --base "
+                         "(a local OpenVLA-7B HF directory); a --policy given is trained on rendered frames.")
+
+
+def preflight(ctx: cache.Context, variants) -> None:
+    """Fail before anything trains when a requested variant's stage B cannot be trained (paper presets)."""
+    cache.preflight(ctx, policies=(True, False) if "no_adaptation" in variants else (True,))
+    if "no_vision" in variants:
+        for ds in ctx.datasets:
+            _need_base(ctx, variant_cfg(ctx, ds, "no_vision"), _variant_dir(ctx, ds, "no_vision") / "policy")
+
+
 def ensure_variant_encoder(ctx: cache.Context, ds: str, variant: str) -> tuple[Path, Path]:
-    """(policy_dir, encoder_dir) of a BrainVLA variant (``full``, ``no_adaptation``, ``no_language``)."""
+    """(policy_dir, encoder_dir) of a BrainVLA variant (``full``, ``no_adaptation``, ``no_language``,
+    ``no_vision``)."""
     if variant == "full":
         pol = cache.ensure_policy(ctx, ds, lora=True)
         return pol, cache.ensure_encoder(ctx, ds, pol)
-    if variant not in ("no_adaptation", "no_language"):
+    if variant not in ("no_adaptation", "no_language", "no_vision"):
         raise ValueError(f"ensure_variant_encoder: variant {variant!r} has no stage C encoder; expected full, "
-                         "no_adaptation or no_language.")
-    pol = cache.ensure_policy(ctx, ds, lora=variant != "no_adaptation")
+                         "no_adaptation, no_language or no_vision.")
+    if variant == "no_vision":
+        pol = ensure_white_policy(ctx, ds)
+    else:
+        pol = cache.ensure_policy(ctx, ds, lora=variant != "no_adaptation")
     objective = "action" if variant == "no_language" else "both"
     d = _variant_dir(ctx, ds, variant) / "encoder"
-    cfg = ctx.cfg(ds)
-    want = dict(preset=cfg.name, steps=ctx.steps_c, policy=str(Path(pol).resolve()), objective=objective)
+    cfg = variant_cfg(ctx, ds, variant)
+    want = dict(preset=cfg.name, steps=ctx.steps_c, policy=str(Path(pol).resolve()), objective=objective,
+                **({"frames": cfg.frames} if variant == "no_vision" else {}))
     if cache._cached(ctx, ds, d, d / "encoder.json", want, f"{variant} stage C encoder"):
         return pol, d
     store = cache.ensure_store(ctx, ds)
@@ -93,11 +146,12 @@ def variant_result(ctx: cache.Context, ds: str, variant: str) -> dict:
     if variant == "full":
         d = cache.ensure_rollouts(ctx, ds, ["full"])["full"]
         return dict(_row(d, ds, label), policy_dir=str(pol), encoder_dir=str(enc))
-    cfg = ctx.cfg(ds)
+    cfg = variant_cfg(ctx, ds, variant)
     store_path = cache.ensure_store(ctx, ds)
     f = _variant_dir(ctx, ds, variant) / "rollout.json"
     key = dict(preset=cfg.name, max_test_episodes=cfg.max_test_episodes, store_mtime=cache._mtime(store_path),
-               encoder_mtime=cache._mtime(Path(enc) / "encoder.json"), policy=str(Path(pol).resolve()))
+               encoder_mtime=cache._mtime(Path(enc) / "encoder.json"), policy=str(Path(pol).resolve()),
+               frames=cfg.frames)
     if f.exists():
         d = json.loads(f.read_text())
         if d.get("key") == key:
@@ -114,7 +168,7 @@ def variant_result(ctx: cache.Context, ds: str, variant: str) -> dict:
         res = rollout.score_rollouts(store.dataset, raw, label)["full"].to_json()
     finally:
         store.close()
-    out = dict(_row(res, ds, label), policy_dir=str(pol), encoder_dir=str(enc), key=key)
+    out = dict(_row(res, ds, label), policy_dir=str(pol), encoder_dir=str(enc), frames=cfg.frames, key=key)
     evaluate.save_json(out, f)
     cache.log(ctx, f"{ds}: {variant} rollouts in {time.time() - t0:.1f} s")
     return json.loads(f.read_text())

@@ -51,7 +51,7 @@ _SAMPLE_NAMES = ("pose", "chunk", "instruction_id", "qpos", "mocap_pos")
 
 
 def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None, resume=False, progress=True,
-            fraction: float = 1.0, force: bool = False):
+            fraction: float = 1.0, force: bool = False, init_from=None):
     """Train the spike encoder: L = L_action + λ·L_align ("both"), L_action ("action"), or L_align ("align").
 
     The encoder forward runs in JAX under ``jax.vjp``; Z crosses to the frozen torch policy through DLPack,
@@ -63,6 +63,12 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     newest valid checkpoint of this run with its early-stopping state and continues with the same batches
     (batch = f(seed, step)); ``out`` records the run fingerprint (``train.rundir``), so another run's
     directory is refused.
+
+    ``init_from``: a finished stage C run directory whose encoder (its ``ckpt_best/``, else ``ckpt/``, as
+    :func:`load_encoder` reads it) is the starting point instead of a fresh initialisation — the second phase
+    of staged training (align first, then the joint objective; ``experiments/staged_vs_joint.py``). Only the
+    parameters are taken (ours: a fresh optimizer and step counter, so ``steps`` counts this phase's steps);
+    the fingerprint records the upstream run's identity and the checkpoint step taken.
     """
     import jax.numpy as jnp
 
@@ -76,9 +82,10 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     out = Path(out)
     store = EpisodeStore(store_path)
     total = rundir.count(steps, cfg.stage_c_steps)
+    warm = {} if init_from is None else {"init_from": _init_identity(init_from)}
     fp = rundir.fingerprint("stage_c", config=rundir.config_without(cfg, "stage_c_steps"), objective=objective,
                             data=rundir.store_identity(store), fraction=fraction, seed=0,
-                            policy=None if policy_dir is None else rundir.run_identity(policy_dir))
+                            policy=None if policy_dir is None else rundir.run_identity(policy_dir), **warm)
     run = rundir.prepare_run_dir(out, fp, resume=resume, force=force, budget={"steps": total},
                                  artifacts=("ckpt", "ckpt_best", "log.csv", "early_stopping.json", "encoder.json"))
     if policy_dir is None:
@@ -88,6 +95,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     out_dim = policy.cfg.hidden_size
     lang = jnp.asarray(policy.language_targets(list(instr.instructions(store.dataset))))
     state, ecfg = _encoder_state(cfg, store, out_dim, cfg.stage_c_lr)
+    if init_from is not None:
+        state = _warm_start(state, init_from, out_dim)
     sampler = StoreSampler(store, "train", cfg.stage_c_batch, seed=1, fraction=fraction)
     frames = FrameRenderer(datasets.store_env(store, cfg), crop=True)
     val_batches = _stage_c_val_batches(cfg, store, objective, frames)
@@ -109,10 +118,44 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     m = {k: hist.rows[-1][k] for k in _METRICS} if ran else {}
     outputs.write_json(out / "encoder.json", dict(preset=cfg.encoder, out_dim=out_dim, n_units=ecfg.n_units,
                                                   objective=objective, steps=int(state.step), policy=str(policy_dir),
-                                                  best_step=hist.best_step, best_val_loss=hist.best_value),
+                                                  best_step=hist.best_step, best_val_loss=hist.best_value,
+                                                  init_from=None if init_from is None else str(init_from)),
                        lock=False)
     store.close()
     return {"step": int(state.step), "best_step": hist.best_step, "best_val_loss": hist.best_value, **m}
+
+
+def _init_checkpoint(init_from) -> Path:
+    """The checkpoint folder a warm start reads: the run's ``ckpt_best/`` when it holds one, else ``ckpt/``."""
+    from brainvla_jax.train.checkpoint import Checkpointer
+
+    d = Path(init_from)
+    if not (d / "encoder.json").exists():
+        raise ValueError(f"stage C init_from={d}: expected a finished stage C run directory (encoder.json, ckpt/), "
+                         "found none; train that run first.")
+    best = d / "ckpt_best"
+    return best if best.exists() and Checkpointer(best).latest_step() is not None else d / "ckpt"
+
+
+def _init_identity(init_from) -> dict:
+    """The fingerprint entry of a warm start: the upstream run's identity, the folder and the step taken."""
+    from brainvla_jax.train import rundir
+    from brainvla_jax.train.checkpoint import Checkpointer
+
+    ck = _init_checkpoint(init_from)
+    return {**rundir.run_identity(init_from), "checkpoint": ck.name, "step": Checkpointer(ck).latest_step()}
+
+
+def _warm_start(state, init_from, out_dim: int):
+    """``state`` with the parameters of the encoder in ``init_from`` (fresh optimizer state, step 0)."""
+    from brainvla_jax.train.checkpoint import Checkpointer
+
+    meta = json.loads((Path(init_from) / "encoder.json").read_text())
+    if meta.get("out_dim") != out_dim:
+        raise ValueError(f"stage C init_from={init_from}: its encoder's out_dim is {meta.get('out_dim')}, this "
+                         f"run's policy needs {out_dim}; warm-start from a run against the same policy.")
+    restored, _ = Checkpointer(_init_checkpoint(init_from)).restore(like=state)
+    return state.replace(params=restored.params, opt_state=state.tx.init(restored.params))
 
 
 #: the step metrics of stage C and the columns of its log.csv

@@ -1,0 +1,145 @@
+"""``PipelineConfig.frames`` (issue 14, the component ablation's "w/o vision": white images in training and in
+rollouts): with ``frames="white"`` every image that reaches the policy — stage B's training batches, the images
+stage C's step feeds the frozen policy, the observations of a causal rollout — is constant white (uint8 255);
+with the default ``"rendered"`` they are the rendered scene. The images are captured where they enter the
+policy (spies on the torch steps, a recording policy in the rollout), not where they are made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from brainvla_jax import datasets
+from brainvla_jax.config import get_pipeline
+
+
+class _Stop(Exception):
+    pass
+
+
+class _RecordingPolicy:
+    """A host-called policy (the ``Policy`` protocol) that keeps every image it is shown and returns zeros."""
+
+    chunk, action_dim = 8, 2
+
+    def __init__(self):
+        self.images = []
+
+    def infer(self, obs):
+        self.images.append(np.asarray(obs.image))
+        return np.zeros((obs.image.shape[0], self.chunk, self.action_dim), np.float32)
+
+
+def _cfg(frames: str):
+    return dataclasses.replace(get_pipeline("debug-d2"), frames=frames)
+
+
+def _is_white(img) -> bool:
+    img = np.asarray(img)
+    return img.dtype == np.uint8 and img.ndim == 4 and bool((img == 255).all())
+
+
+def _is_rendered(img) -> bool:
+    img = np.asarray(img)
+    return img.dtype == np.uint8 and img.ndim == 4 and not (img == 255).all() and float(img.std()) > 1.0
+
+
+def _rollout_images(store, cfg) -> np.ndarray:
+    from brainvla_jax.stages import rollout as rollout_stage
+
+    pol = _RecordingPolicy()
+    eps = store.episode_ids("test")[:1]
+    rollout_stage.causal_rollout(store, eps, pol, modalities=["full"], batch_size=1, progress=False,
+                                 env=datasets.store_env(store, cfg))
+    assert len(pol.images) > 1  # one image per query
+    return np.concatenate(pol.images)
+
+
+def _stage_c_images(monkeypatch, store_path, policy_dir, out, cfg) -> np.ndarray:
+    """The images stage C's first step hands the frozen torch policy (captured inside ``stage_c``)."""
+    import vla_bridge.train as vt
+
+    from brainvla_jax.stages import encoder as encoder_stage
+
+    got = {}
+
+    def spy(*args, **kw):
+        def step(params, opt_state, batch):
+            got["images"] = np.asarray(batch["images"])
+            raise _Stop
+
+        return step
+
+    monkeypatch.setattr(vt, "make_stage_c_step", spy)
+    with pytest.raises(_Stop):
+        encoder_stage.stage_c(cfg, store_path, out, policy_dir, objective="both", steps=1, progress=False)
+    return got["images"]
+
+
+def _stage_b_images(monkeypatch, store_path, out, cfg) -> np.ndarray:
+    """The images of stage B's first training batch, as ``train_policy`` hands its batches to the trainer."""
+    import vla_bridge.train as vt
+
+    from brainvla_jax.stages import policy as policy_stage
+
+    got = {}
+
+    def spy(model, tok, batch_fn, *args, **kw):
+        got["images"] = np.asarray(batch_fn(0)["images"])
+        raise _Stop
+
+    monkeypatch.setattr(vt, "train_stage_b", spy)
+    with pytest.raises(_Stop):
+        policy_stage.train_policy(cfg, store_path, out, steps=1, progress=False)
+    return got["images"]
+
+
+def test_white_frames_reach_the_policy_in_training_and_in_rollouts(debug_stores, debug_policy_m2, tmp_path,
+                                                                   monkeypatch):
+    from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.stages import policy as policy_stage
+
+    white = _cfg("white")
+    assert _is_white(_stage_b_images(monkeypatch, debug_stores["m2"], tmp_path / "b", white))
+    # stage B's pre-rendered frame pool (the tiny presets) is white too
+    store = EpisodeStore(debug_stores["m2"])
+    try:
+        pooled = policy_stage.stage_b_batches(store, 4, cfg=dataclasses.replace(white, stage_b_pool=8))(0)
+        assert _is_white(pooled["images"])
+        assert _is_white(_stage_c_images(monkeypatch, debug_stores["m2"], debug_policy_m2, tmp_path / "c", white))
+        assert _is_white(_rollout_images(store, white))
+    finally:
+        store.close()
+
+
+def test_rendered_frames_reach_the_policy_by_default(debug_stores, debug_policy_m2, tmp_path, monkeypatch):
+    from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.stages import policy as policy_stage
+
+    rendered = _cfg("rendered")
+    assert get_pipeline("debug-d2").frames == "rendered"
+    store = EpisodeStore(debug_stores["m2"])
+    try:
+        assert _is_rendered(policy_stage.stage_b_batches(store, 4, cfg=rendered)(0)["images"])
+        assert _is_rendered(_stage_c_images(monkeypatch, debug_stores["m2"], debug_policy_m2, tmp_path / "c",
+                                            rendered))
+        assert _is_rendered(_rollout_images(store, rendered))
+    finally:
+        store.close()
+
+
+def test_frames_mode_is_validated_and_in_the_run_fingerprint():
+    from brainvla_jax import envs
+    from brainvla_jax.train import rundir
+
+    with pytest.raises(ValueError, match="frames must be 'rendered' or 'white'"):
+        _cfg("black")
+    with pytest.raises(ValueError, match="frames must be one of"):
+        envs.make_env("d2", frames="grey")
+    # stage B and stage C fingerprint the whole config: a white-frame run never resumes a rendered one
+    a, b = (rundir.config_without(_cfg(m), "stage_c_steps") for m in ("rendered", "white"))
+    assert a["frames"] == "rendered" and b["frames"] == "white"
+    assert rundir.digest(rundir.fingerprint("stage_c", config=a)) != rundir.digest(rundir.fingerprint("stage_c", config=b))
