@@ -376,6 +376,43 @@ def loss_curves(run_dirs, path: Path, title: str = "") -> Path | None:
     outputs.save_figure(fig, path, dpi=110)
     plt.close(fig)
     return Path(path)
+def training_curves(arms: dict, path: Path, columns: Sequence[str] = ("loss", "action_loss", "align_loss", "val_loss"),
+                    title: str = "", marks: dict | None = None) -> Path:
+    """Training curves of several arms on one set of panels (one panel per log column, one line per arm).
+
+    arms: {label: [(log.csv path, step offset), ...]}: an arm trained in phases is its phases' logs, each
+    shifted by the steps before it (staged vs joint stage C). marks: {label: step} drawn as a dashed vertical
+    line in that arm's colour (where a phase ends). Missing columns / NaN cells are skipped."""
+    plt = pyplot()
+    fig, axs = plt.subplots(1, len(columns), figsize=(3.6 * len(columns), 2.9), squeeze=False)
+    for i, (lab, parts) in enumerate(arms.items()):
+        colour = f"C{i}"
+        for ax, col in zip(axs[0], columns):
+            xs, ys = [], []
+            for p, off in parts:
+                cols = _read_log(Path(p)) if Path(p).is_file() else {}
+                if "step" in cols and col in cols:
+                    xs.append(cols["step"] + off)
+                    ys.append(cols[col])
+            if xs:
+                x, y = np.concatenate(xs), np.concatenate(ys)
+                ok = np.isfinite(y)
+                ax.plot(x[ok], y[ok], color=colour, marker="." if ok.sum() < 30 else None, lw=1, label=lab)
+            if marks and lab in marks:
+                ax.axvline(marks[lab], color=colour, ls="--", lw=0.8)
+    for ax, col in zip(axs[0], columns):
+        ax.set_title(col, fontsize=9)
+        ax.set_xlabel("step", fontsize=7)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    outputs.save_figure(fig, path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Sweeps (brainvla_jax.sweep): a metric against a numeric axis, one line per value of the other axes, the spread
 # over test sessions and seeds shaded (mean ± std)

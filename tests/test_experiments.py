@@ -26,7 +26,7 @@ pytestmark = pytest.mark.slow  # ~4-5 min on 2 shared cores (stage B/C, baseline
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ("table1_decoding", "oracle_policy", "ablation_modality", "per_dimension", "task_level", "latency",
-           "alignment_matrix", "component_ablation")
+           "alignment_matrix", "component_ablation", "staged_vs_joint")
 FAST = ["--preset", "debug", "--torch-threads", "1", "--quiet"]
 
 
@@ -368,8 +368,50 @@ def test_component_ablation_debug(shared):
     fp = json.loads((Path(by["no_language"]["encoder_dir"]) / "run.json").read_text())["fingerprint"]
     assert fp["objective"] == "action"
     assert Path(by["full"]["encoder_dir"]) == d2 / "encoder"
+    # w/o vision: its own stage B and stage C, both fingerprinted with white frames, and white-frame rollouts
+    nv = by["no_vision"]
+    assert nv["frames"] == "white" and Path(nv["policy_dir"]) == d2 / "ablation" / "no_vision" / "policy"
+    fp = json.loads((Path(nv["policy_dir"]) / "run.json").read_text())["fingerprint"]
+    assert fp["inputs"]["preset"]["frames"] == "white"
+    meta = json.loads((Path(nv["encoder_dir"]) / "encoder.json").read_text())
+    assert Path(meta["policy"]) == Path(nv["policy_dir"]) and meta["objective"] == "both"
+    fp = json.loads((Path(nv["encoder_dir"]) / "run.json").read_text())["fingerprint"]
+    assert fp["config"]["frames"] == "white"
+    assert all(by[v].get("frames", "rendered") == "rendered" for v in ("no_adaptation", "no_language"))
     # w/o VLA: the MLP decoder of the sweep, one row per test session
     t = read_table(Path(by["no_vla"]["sweep_dir"]) / "table.csv")
     assert {r["variant"] for r in t} == {"mlp"} and len(t) == by["no_vla"]["n_sessions"]
     np.testing.assert_allclose(np.mean([r["r2"] for r in t]), by["no_vla"]["r2_mean"], rtol=1e-6)
 
+
+# ------------------------------------------------------------------------------------------------------------
+# Staged vs joint stage C (issue 14 item 3)
+
+@pytest.mark.timeout(2400)  # two extra stage C phases and one more rollout on 2 shared cores
+def test_staged_vs_joint_debug(shared):
+    from experiments import staged_vs_joint
+
+    rows = staged_vs_joint.main(FAST + ["--out", str(shared), "--datasets", "m2", "--batches", "2"])
+    assert [(r["arm"], r["dataset"]) for r in rows] == [("staged", "m2"), ("joint", "m2")]
+    by = {r["arm"]: r for r in rows}
+    d2 = shared / "m2"
+    # equal budgets: the joint arm is the cached BrainVLA encoder; the staged arm splits its budget in two phases
+    total = json.loads((d2 / "encoder" / "run.json").read_text())["budget"]["steps"]
+    assert by["joint"]["budget"] == by["staged"]["budget"] == total and Path(by["joint"]["encoder_dir"]) == d2 / "encoder"
+    align, joint = d2 / "staged_vs_joint" / "align", d2 / "staged_vs_joint" / "joint"
+    a_meta, j_meta = (json.loads((d / "encoder.json").read_text()) for d in (align, joint))
+    assert a_meta["objective"] == "align" and j_meta["objective"] == "both"
+    assert by["staged"]["steps_align"] == a_meta["steps"] >= 1 and by["staged"]["steps_joint"] == j_meta["steps"] >= 1
+    budgets = [json.loads((d / "run.json").read_text())["budget"]["steps"] for d in (align, joint)]
+    assert sum(budgets) == total
+    # the joint phase starts from the align phase's encoder, and its fingerprint says so
+    fp = json.loads((joint / "run.json").read_text())["fingerprint"]
+    assert fp["init_from"]["run_id"] == json.loads((align / "run.json").read_text())["run_id"]
+    assert Path(j_meta["init_from"]) == align
+    for r in rows:
+        assert math.isfinite(r["r2_mean"]) and 0 <= r["sr_mean"] <= 1 and r["n_scored"] > 0
+        assert 0 <= r["top1"] <= r["top5"] <= 1 and r["n_retrieval"] == 2 * 32
+    back = read_csv(shared / "staged_vs_joint.csv")
+    assert [(c["arm"], c["dataset"]) for c in back] == [("staged", "m2"), ("joint", "m2")]
+    assert float(back[0]["top5"]) == pytest.approx(by["staged"]["top5"])
+    check_png(shared / "staged_vs_joint_m2.png")

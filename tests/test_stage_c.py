@@ -203,3 +203,48 @@ def test_stage_c_checkpoints_written_before_the_one_loop_resume_their_early_stop
     hooks.save(6, state, {**meta, "bad_evals": 2, "elapsed": 0.0, "stopped_early": False})
     assert json.loads((tmp_path / "early_stopping.json").read_text()) == {"best": 0.5, "best_step": 2, "bad": 2}
     assert Checkpointer(tmp_path / "ckpt").restore(state, 6)[1]["objective"] == "both"
+
+
+def test_stage_c_init_from_starts_from_the_given_encoder(debug_stores, debug_policy_m2, tmp_path, monkeypatch):
+    """Staged training's second phase (``stage_c(init_from=...)``): its first step gets the encoder parameters
+    of the finished run it warm-starts from (not a fresh initialisation), and its fingerprint names that run."""
+    import json
+
+    import vla_bridge.train as vt
+
+    from brainvla_jax.data.episodes import EpisodeStore
+
+    cfg = get_pipeline("debug-d2")
+    a = tmp_path / "align"
+    encoder_stage.stage_c(cfg, debug_stores["m2"], a, debug_policy_m2, objective="align", steps=1, progress=False)
+    got = {}
+
+    class _Stop(Exception):
+        pass
+
+    def spy(*args, **kw):
+        def step(params, opt_state, batch):
+            got["params"] = params
+            raise _Stop
+
+        return step
+
+    monkeypatch.setattr(vt, "make_stage_c_step", spy)
+    for d, init in ((tmp_path / "warm", a), (tmp_path / "fresh", None)):
+        with pytest.raises(_Stop):
+            encoder_stage.stage_c(cfg, debug_stores["m2"], d, debug_policy_m2, objective="both", steps=1,
+                                  progress=False, init_from=init)
+        got[d.name] = got.pop("params")
+    store = EpisodeStore(debug_stores["m2"])
+    try:
+        _, want = encoder_stage.load_encoder(a, cfg, store)
+    finally:
+        store.close()
+    same = lambda x, y: all(np.array_equal(u, v) for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
+    assert same(got["warm"], want) and not same(got["fresh"], want)
+    fp = json.loads((tmp_path / "warm" / "run.json").read_text())["fingerprint"]
+    assert fp["init_from"]["run_id"] == json.loads((a / "run.json").read_text())["run_id"]
+    assert "init_from" not in json.loads((tmp_path / "fresh" / "run.json").read_text())["fingerprint"]
+    with pytest.raises(ValueError, match="expected a finished stage C run directory"):
+        encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / "bad", debug_policy_m2, objective="both", steps=1,
+                              progress=False, init_from=tmp_path / "nothing")

@@ -134,9 +134,6 @@ def _row(res: dict, dataset: str, method: str) -> dict:
 def variant_result(ctx: cache.Context, ds: str, variant: str) -> dict:
     """One scored ablation row: method label, dataset, ``report.ROW_KEYS``, per-session R²/SR, and
     ``policy_dir``/``encoder_dir`` (or ``sweep_dir`` for ``no_vla``). Cached in the variant's folder."""
-    from brainvla_jax import evaluate
-    from brainvla_jax.data.episodes import EpisodeStore
-
     if variant not in COMPONENTS:
         raise ValueError(f"unknown ablation variant {variant!r}. Available: {', '.join(COMPONENTS)}.")
     label = LABELS[variant]
@@ -146,9 +143,17 @@ def variant_result(ctx: cache.Context, ds: str, variant: str) -> dict:
     if variant == "full":
         d = cache.ensure_rollouts(ctx, ds, ["full"])["full"]
         return dict(_row(d, ds, label), policy_dir=str(pol), encoder_dir=str(enc))
-    cfg = variant_cfg(ctx, ds, variant)
+    return scored_rollout(ctx, ds, variant_cfg(ctx, ds, variant), pol, enc, label,
+                          _variant_dir(ctx, ds, variant) / "rollout.json")
+
+
+def scored_rollout(ctx: cache.Context, ds: str, cfg, pol: Path, enc: Path, label: str, f: Path) -> dict:
+    """The table row (:func:`_row`) of causal rollouts of (policy ``pol``, encoder ``enc``) on the test
+    episodes, with ``cfg``'s env (its frames), cached in ``f`` keyed by the models and the settings."""
+    from brainvla_jax import datasets, evaluate
+    from brainvla_jax.data.episodes import EpisodeStore
+
     store_path = cache.ensure_store(ctx, ds)
-    f = _variant_dir(ctx, ds, variant) / "rollout.json"
     key = dict(preset=cfg.name, max_test_episodes=cfg.max_test_episodes, store_mtime=cache._mtime(store_path),
                encoder_mtime=cache._mtime(Path(enc) / "encoder.json"), policy=str(Path(pol).resolve()),
                frames=cfg.frames)
@@ -161,8 +166,6 @@ def variant_result(ctx: cache.Context, ds: str, variant: str) -> dict:
     try:
         pol_m, encode, params = rollout.load_models(cfg, store, pol, enc)
         eps = build.limit_episodes(store, store.episode_ids("test"), cfg.max_test_episodes)
-        from brainvla_jax import datasets
-
         raw = rollout.causal_rollout(store, eps, pol_m, encode, params, ["full"], cfg.rollout_batch, ctx.progress,
                                      env=datasets.store_env(store, cfg))
         res = rollout.score_rollouts(store.dataset, raw, label)["full"].to_json()
@@ -170,7 +173,7 @@ def variant_result(ctx: cache.Context, ds: str, variant: str) -> dict:
         store.close()
     out = dict(_row(res, ds, label), policy_dir=str(pol), encoder_dir=str(enc), frames=cfg.frames, key=key)
     evaluate.save_json(out, f)
-    cache.log(ctx, f"{ds}: {variant} rollouts in {time.time() - t0:.1f} s")
+    cache.log(ctx, f"{ds}: {label} rollouts in {time.time() - t0:.1f} s")
     return json.loads(f.read_text())
 
 
@@ -192,3 +195,45 @@ def _mlp_result(ctx: cache.Context, ds: str) -> dict:
     finally:
         st.close()
     return dict(_summary(per, ds, LABELS["no_vla"], n), sweep_dir=str(d))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Staged vs joint stage C (experiments/staged_vs_joint.py)
+
+def stage_c_budget(enc_dir: Path) -> int:
+    """The step budget a stage C run was given (its ``run.json`` budget; else its stamp's or its steps)."""
+    enc_dir = Path(enc_dir)
+    for f, get in ((enc_dir / "run.json", lambda d: d["budget"]["steps"]), (enc_dir / cache.STAMP, lambda d: d["steps"]),
+                   (enc_dir / "encoder.json", lambda d: d["steps"])):
+        try:
+            return int(get(json.loads(f.read_text())))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    raise ValueError(f"{enc_dir}: no stage C step budget found (run.json, {cache.STAMP} or encoder.json).")
+
+
+def ensure_staged_encoder(ctx: cache.Context, ds: str, pol: Path, total: int, align_steps: int) -> dict:
+    """Staged stage C against policy ``pol``: ``align_steps`` steps of the alignment objective alone
+    (``OUT/<ds>/staged_vs_joint/align``), then ``total - align_steps`` steps of the joint objective ("both")
+    warm-started from that encoder (``stage_c(init_from=...)``, ``OUT/<ds>/staged_vs_joint/joint``), so its
+    budget equals a joint run of ``total`` steps. Returns {"align": dir, "joint": dir}; each phase is stamped
+    and reused, an interrupted phase resumed."""
+    if not 1 <= align_steps < total:
+        raise ValueError(f"staged stage C: align steps must be in [1, {total - 1}] for a budget of {total} steps, "
+                         f"got {align_steps}; pass a larger --steps-c or another --align-fraction.")
+    cfg = ctx.cfg(ds)
+    root = ctx.dir(ds) / "staged_vs_joint"
+    phases = (("align", "align", align_steps, None), ("joint", "both", total - align_steps, root / "align"))
+    out = {}
+    for name, objective, steps, init in phases:
+        d = root / name
+        want = dict(preset=cfg.name, steps=steps, policy=str(Path(pol).resolve()), objective=objective,
+                    total=total, init_from=None if init is None else str(init.resolve()))
+        if not cache._cached(ctx, ds, d, d / "encoder.json", want, f"staged stage C ({name} phase)"):
+            t0 = time.time()
+            encoder.stage_c(cfg, cache.ensure_store(ctx, ds), d, pol, objective=objective, steps=steps,
+                            resume=(d / "ckpt").exists(), progress=ctx.progress, init_from=init)
+            cache._write_stamp(d, dict(want, done=True, seconds=round(time.time() - t0, 1)))
+            cache.log(ctx, f"{ds}: staged stage C, {name} phase ({objective}, {steps} steps) in {time.time() - t0:.1f} s")
+        out[name] = d
+    return out
