@@ -115,7 +115,7 @@ def test_white_frames_reach_the_policy_in_training_and_in_rollouts(debug_stores,
         store.close()
 
 
-def test_rendered_frames_reach_the_policy_by_default(debug_stores, debug_policy_m2, tmp_path, monkeypatch):
+def test_rendered_frames_reach_the_policy_by_default(debug_stores):
     from brainvla_jax.data.episodes import EpisodeStore
     from brainvla_jax.stages import policy as policy_stage
 
@@ -124,8 +124,7 @@ def test_rendered_frames_reach_the_policy_by_default(debug_stores, debug_policy_
     store = EpisodeStore(debug_stores["m2"])
     try:
         assert _is_rendered(policy_stage.stage_b_batches(store, 4, cfg=rendered)(0)["images"])
-        assert _is_rendered(_stage_c_images(monkeypatch, debug_stores["m2"], debug_policy_m2, tmp_path / "c",
-                                            rendered))
+        # (stage C's rendered frames: tests/test_stage_c.py::test_stage_c_feeds_the_policy_rendered_frames_by_default)
         assert _is_rendered(_rollout_images(store, rendered))
     finally:
         store.close()

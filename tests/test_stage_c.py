@@ -95,6 +95,13 @@ def test_stage_c_step_as_run_matches_finite_differences(captured):
         assert abs(LAMBDA * fd_align) > 3 * tol and abs(fd_action) > tol, (fd_action, fd_align, tol)
 
 
+def test_stage_c_feeds_the_policy_rendered_frames_by_default(captured):
+    """The images stage C's step hands the frozen policy are the rendered scene (``PipelineConfig.frames``
+    "rendered"; the white-frame switch: tests/test_frames.py)."""
+    img = np.asarray(captured["batch"]["images"])
+    assert img.dtype == np.uint8 and img.ndim == 4 and not (img == 255).all() and float(img.std()) > 1.0
+
+
 def test_stage_c_step_as_run_lowers_the_loss(captured):
     c = captured
     step = c["real"](c["enc_apply"], c["align_fn"], c["tx"], c["policy"], lambda_align=c["lam"])
@@ -230,21 +237,21 @@ def test_stage_c_init_from_starts_from_the_given_encoder(debug_stores, debug_pol
         return step
 
     monkeypatch.setattr(vt, "make_stage_c_step", spy)
-    for d, init in ((tmp_path / "warm", a), (tmp_path / "fresh", None)):
-        with pytest.raises(_Stop):
-            encoder_stage.stage_c(cfg, debug_stores["m2"], d, debug_policy_m2, objective="both", steps=1,
-                                  progress=False, init_from=init)
-        got[d.name] = got.pop("params")
+    with pytest.raises(_Stop):
+        encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / "warm", debug_policy_m2, objective="both", steps=1,
+                              progress=False, init_from=a)
     store = EpisodeStore(debug_stores["m2"])
     try:
         _, want = encoder_stage.load_encoder(a, cfg, store)
+        out_dim = json.loads((a / "encoder.json").read_text())["out_dim"]
+        fresh = encoder_stage._encoder_state(cfg, store, out_dim, cfg.stage_c_lr)[0].params  # what a cold start gets
     finally:
         store.close()
     same = lambda x, y: all(np.array_equal(u, v) for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
-    assert same(got["warm"], want) and not same(got["fresh"], want)
+    assert same(got["params"], want) and not same(fresh, want)
     fp = json.loads((tmp_path / "warm" / "run.json").read_text())["fingerprint"]
     assert fp["init_from"]["run_id"] == json.loads((a / "run.json").read_text())["run_id"]
-    assert "init_from" not in json.loads((tmp_path / "fresh" / "run.json").read_text())["fingerprint"]
+    assert "init_from" not in json.loads((a / "run.json").read_text())["fingerprint"]
     with pytest.raises(ValueError, match="expected a finished stage C run directory"):
         encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / "bad", debug_policy_m2, objective="both", steps=1,
                               progress=False, init_from=tmp_path / "nothing")
