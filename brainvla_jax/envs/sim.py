@@ -4,8 +4,9 @@
 ``observe(params, state)`` is the one observation path: ``render.render_state`` (kinematics -> camera/light
 -> ray cast, or the GL backend) then ``render.observation_transform`` (centre crop of ``crop_area`` of the
 image area, resize to ``obs_size``); with ``SimParams.frames == "white"`` (the component ablation's
-"w/o vision": white images in training and in rollouts) it is a constant white image (uint8 255) instead. Rollouts call it per query, ``data.samples.FrameRenderer`` calls
-:func:`observe_qpos` for stored GT states, and the ``render`` command draws its frames through it.
+"w/o vision": white images in training and in rollouts) it is a constant white image (uint8 255) instead.
+Rollouts call it per query, ``data.samples.FrameRenderer`` calls :func:`observe_qpos` for stored GT states,
+and the ``render`` command draws its frames through it.
 """
 
 from __future__ import annotations
@@ -109,4 +110,4 @@ def make_env(scene: str, *, pose_map=None, mode: base.Mode = "kinematic", camera
     rp = render_params.scene_render_params(sc.name, camera=camera, height=render_size, width=render_size,
                                            backend=backend)
     return Env(scene=sc, params=SimParams(env=ep, render=rp, obs_size=int(obs_size), crop_area=float(crop_area),
-                                                     frames=frames))
+                                          frames=frames))
