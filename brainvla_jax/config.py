@@ -89,6 +89,10 @@ class PipelineConfig:
     baseline_epochs: int = 30
     baseline_patience: int = 6
     baseline_steps_per_epoch: int | None = None  # None: one pass over the training bins (the paper's epochs)
+    # epochs at most of the five binned Table 1 baselines (CycleGAN+WF, NoMAD, SPINT, NDT2/3-style; None:
+    # baseline_epochs). The CPU presets give them the paper's 30 (epochs of 50 steps) with baseline_patience,
+    # so that early stopping decides, while the LSTM keeps the quickstart's 3 (docs/baselines.md "Budget")
+    binned_baseline_epochs: int | None = None
     # POYO budget in optimizer steps (ours, CPU presets; None: baseline_epochs × steps_per_epoch as the paper),
     # cosine decay over it, validation every poyo_eval_every steps with baseline_patience (docs/method.md)
     poyo_steps: int | None = None
@@ -158,7 +162,8 @@ _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=15
                        stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
                        ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                        max_test_episodes=24, render_size=128, obs_size=112,
-                       baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100)
+                       baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100,
+                       binned_baseline_epochs=30)
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 

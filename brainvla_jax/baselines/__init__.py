@@ -81,8 +81,9 @@ def train_and_decode(name: str, cfg, train: Sequence[dict], val: Sequence[dict],
 
     Args:
       name: one of :data:`BINNED_BASELINES`.
-      cfg: a :class:`brainvla_jax.config.PipelineConfig`: ``baseline_epochs`` / ``baseline_patience`` /
-        ``baseline_steps_per_epoch`` (capped at 50 steps per epoch like the LSTM's) set the budget; the model
+      cfg: a :class:`brainvla_jax.config.PipelineConfig`: ``binned_baseline_epochs`` (else ``baseline_epochs``) /
+        ``baseline_patience`` / ``baseline_steps_per_epoch`` (capped at 50 steps per epoch like the LSTM's) set
+        the budget; the model
         size preset follows ``cfg.encoder`` ("paper" or "tiny").
       train, val: session dicts with ``counts [T, N]``, ``velocity [T, D]``, ``mask [T]`` and optional
         ``segments`` [(start, stop)] (episode bins: SPINT calibration anchors).
@@ -100,7 +101,8 @@ def train_and_decode(name: str, cfg, train: Sequence[dict], val: Sequence[dict],
         raise ValueError(f"train_and_decode trains {', '.join(BINNED_BASELINES)}; got {name!r}.")
     size = "paper" if cfg.encoder == "paper" else "tiny"
     spe = None if cfg.baseline_steps_per_epoch is None else min(50, cfg.baseline_steps_per_epoch)
-    budget = TrainBudget(max_epochs=cfg.baseline_epochs, patience=cfg.baseline_patience, steps_per_epoch=spe,
+    epochs = cfg.baseline_epochs if cfg.binned_baseline_epochs is None else cfg.binned_baseline_epochs
+    budget = TrainBudget(max_epochs=epochs, patience=cfg.baseline_patience, steps_per_epoch=spe,
                          batch_size=64 if size == "paper" else 32, lr=LEARNING_RATES.get(name, 1e-3),
                          progress=progress)
     tr = [(a["counts"], a["velocity"], a["mask"]) for a in train]
