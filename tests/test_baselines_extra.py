@@ -253,3 +253,30 @@ def test_spint_calibration_trials_are_time_normalised():
     np.testing.assert_allclose(spint.calibration_windows(z, np.array([5]), 4)[0, :, 2], [5, 6, 7, 8])  # start bins
     with pytest.raises(ValueError, match=r"\[C, 2\]"):
         spint.calibration_windows(z, np.zeros((2, 3), int), 4)
+
+
+def test_binned_budget_lets_early_stopping_fire(monkeypatch, data):
+    """Issue 13's protocol: at most 30 epochs, early stopping after 6 non-improving evaluations. The tiny
+    presets once gave the binned rows 3 evaluations (patience 6 could never fire); train_and_decode must hand
+    ``binned_baseline_epochs`` (not the LSTM's ``baseline_epochs``) to the trainers."""
+    from brainvla_jax import baselines
+    from brainvla_jax.config import get_pipeline
+
+    for name in ("tiny-d1", "tiny-d2", "paper-d1", "paper-d2"):
+        c = get_pipeline(name)
+        epochs = c.baseline_epochs if c.binned_baseline_epochs is None else c.binned_baseline_epochs
+        assert c.baseline_patience < epochs <= 30, (name, epochs, c.baseline_patience)
+    seen = {}
+
+    def fake_train(tr, va, size, budget, stats=None):
+        seen["budget"] = budget
+        raise StopIteration
+
+    monkeypatch.setattr(ndt2, "train_ndt2", fake_train)
+    cfg = dataclasses.replace(get_pipeline("debug"), binned_baseline_epochs=7, baseline_epochs=1)
+    sess = lambda s: dict(counts=s[0], velocity=s[1], mask=s[2])  # noqa: E731
+    with pytest.raises(StopIteration):
+        baselines.train_and_decode("ndt2", cfg, [sess(s) for s in data["train"]], [sess(s) for s in data["val"]],
+                                   {"t": {"counts": data["test"][0]}})
+    b = seen["budget"]
+    assert (b.max_epochs, b.patience, b.steps_per_epoch) == (7, cfg.baseline_patience, 20)
