@@ -283,6 +283,10 @@ from brainvla_jax.falcon_cli import register as _register_falcon  # noqa: E402  
 
 _register_falcon(app)
 
+from brainvla_jax.export_cli import register as _register_export  # noqa: E402  (brainvla export)
+
+_register_export(app)
+
 
 def main():  # console script
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # JAX and torch share one GPU

@@ -100,10 +100,14 @@ def _varints(values) -> bytes:
     u = np.ascontiguousarray(values, np.int64).reshape(-1).view(np.uint64)
     if u.size == 0:
         return b""
-    groups = ((u[:, None] >> (np.arange(10, dtype=np.uint64) * np.uint64(7))) & np.uint64(0x7F)).astype(np.uint8)
+    top = int(u.max())
+    if top < 0x80:  # token types, masks, small ids: one byte each
+        return u.astype(np.uint8).tobytes()
+    width = (top.bit_length() + 6) // 7  # groups of 7 bits the largest value needs (10 for negatives)
+    groups = ((u[:, None] >> (np.arange(width, dtype=np.uint64) * np.uint64(7))) & np.uint64(0x7F)).astype(np.uint8)
     nz = groups != 0
-    nbytes = np.where(nz.any(1), 10 - np.argmax(nz[:, ::-1], axis=1), 1)
-    k = np.arange(10)[None, :]
+    nbytes = np.where(nz.any(1), width - np.argmax(nz[:, ::-1], axis=1), 1)
+    k = np.arange(width)[None, :]
     groups |= ((k < nbytes[:, None] - 1).astype(np.uint8) << 7)
     return groups[k < nbytes[:, None]].tobytes()
 
@@ -161,11 +165,18 @@ def _read_varint(buf: bytes, i: int) -> tuple[int, int]:
 
 
 def _unpack_varints(buf: bytes) -> np.ndarray:
-    vals, i = [], 0
-    while i < len(buf):
-        v, i = _read_varint(buf, i)
-        vals.append(v)
-    return np.array(vals, np.uint64).view(np.int64) if vals else np.zeros(0, np.int64)
+    """Packed varints -> int64 (vectorised over values; a loop over the ≤ 10 byte positions)."""
+    b = np.frombuffer(buf, np.uint8)
+    ends = np.nonzero(b < 0x80)[0]
+    if len(ends) == 0:
+        return np.zeros(0, np.int64)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    n = ends - starts + 1
+    out = np.zeros(len(ends), np.uint64)
+    for j in range(int(n.max())):
+        m = n > j
+        out[m] |= (b[starts[m] + j] & 0x7F).astype(np.uint64) << np.uint64(7 * j)
+    return out.view(np.int64)
 
 
 def parse_example(record: bytes) -> dict[str, object]:
