@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up BrainVLA-JAX in ./.venv on a fresh machine (CPU). Usage: bash scripts/setup.sh [--test]
-#   --test  also installs the test-only extras (pytest, scikit-learn, the official FALCON reader).
+#   --test  also installs the test-only extras (pytest, scikit-learn, the official FALCON reader, the export readers).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -22,6 +22,8 @@ if [ "${1:-}" = "--test" ]; then
   python -m pip install -q -e ".[test]"
   # The official FALCON reader, for the reader-parity test only (it imports hydra).
   python -m pip install -q falcon-challenge==1.0.2
+  # The export read-back tests: pyarrow (LeRobot's parquet) and TFDS's RLDS parser (no TensorFlow; ~100 MB).
+  python -m pip install -q pyarrow==26.0.1 tensorflow-datasets==4.9.10
 else
   python -m pip install -q -e .
 fi
