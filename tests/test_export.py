@@ -33,18 +33,34 @@ def _need(module):
         pytest.skip(f"{module} not installed")
 
 
+_RENDERERS = {}
+
+
+def _renderer(store_path):
+    """One FrameRenderer (one compiled program) per store for the exports and the truth frames of this module."""
+    if store_path not in _RENDERERS:
+        from brainvla_jax import datasets
+        from brainvla_jax.config import get_pipeline
+        from brainvla_jax.data.samples import FrameRenderer
+
+        with EpisodeStore(store_path) as s:
+            _RENDERERS[store_path] = FrameRenderer(datasets.store_env(s, get_pipeline("debug-d2")), crop=False)
+    return _RENDERERS[store_path]
+
+
 @pytest.fixture(scope="module")
 def exports(debug_stores, tmp_path_factory):
     from brainvla_jax.stages.export import export_store
 
     root = tmp_path_factory.mktemp("export")
+    fr = _renderer(debug_stores["m2"])
     out = {"rlds": export_store(debug_stores["m2"], "rlds", root / "rlds", episodes=M2_EPISODES,
-                                preset="debug-d2", progress=False),
+                                renderer=fr, progress=False),
            "rlds_h1": export_store(debug_stores["h1"], "rlds", root / "rlds_h1", episodes=[0], frames=False,
                                    progress=False)}
     if _has("pyarrow"):
         out["lerobot"] = export_store(debug_stores["m2"], "lerobot", root / "lerobot", episodes=M2_EPISODES,
-                                      preset="debug-d2", progress=False)
+                                      renderer=fr, progress=False)
     return out
 
 
@@ -66,14 +82,12 @@ def _truth(store_path, k, L, frames_at=()):
                                        min_len=L, buckets=(L,))
         strings = instructions.instructions(s.dataset)
         frames = {}
-        if frames_at:
-            from brainvla_jax import datasets
-            from brainvla_jax.config import get_pipeline
-            from brainvla_jax.data.samples import FrameRenderer
+        if frames_at:  # rendered here from the store's states, padded to the export's batch of 64 (no recompile)
+            from brainvla_jax.stages.export import RENDER_BATCH
 
-            fr = FrameRenderer(datasets.store_env(s, get_pipeline("debug-d2")), crop=False)
-            idx = np.array(frames_at)
-            frames = dict(zip(frames_at, np.asarray(fr(e["qpos"][idx], e["mocap_pos"][idx]))))
+            idx = np.array(list(frames_at) + [0] * (RENDER_BATCH - len(frames_at)))
+            imgs = np.asarray(_renderer(store_path)(e["qpos"][idx], e["mocap_pos"][idx]))
+            frames = dict(zip(frames_at, imgs))
         return dict(e=e, tok=tok, T=T, frames=frames,
                     text=[strings[i] if i >= 0 else "" for i in e["bin_instruction_id"]])
 
@@ -213,7 +227,7 @@ def test_export_cli(debug_stores, tmp_path):
     r = CliRunner().invoke(app, ["export", "--store", str(debug_stores["m2"]), "--format", "rlds", "--out",
                                  str(tmp_path / "x"), "--episodes", "2-3", "--no-frames"])
     assert r.exit_code == 0, r.output
-    res = json.loads(r.output.strip().splitlines()[-1])
+    res = json.loads(next(ln for ln in r.output.splitlines() if ln.startswith("{")))  # progress goes to stderr
     assert res["episodes"] == 2 and not res["frames"]
     r = CliRunner().invoke(app, ["export", "--store", str(debug_stores["m2"]), "--format", "rlds", "--out",
                                  str(tmp_path / "x"), "--episodes", "2"])

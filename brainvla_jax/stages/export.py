@@ -202,9 +202,13 @@ def _prepare_out(out: Path) -> Path:
 
 # long: one loop over episodes that feeds either writer; splitting it would only pass its locals around
 def export_store(store_path, fmt: Format, out, episodes: Sequence[int] | None = None, frames: bool = True,
-                 preset: str | None = None, name: str | None = None, progress: bool = True) -> dict:
+                 preset: str | None = None, name: str | None = None, progress: bool = True,
+                 renderer=None) -> dict:
     """`brainvla export`: write the store's episodes as RLDS (``out/<name>/1.0.0/``, TFDS layout) or as a
-    LeRobotDataset v3.0 (``out/meta``, ``out/data``). Returns a summary (paths, counts, token length)."""
+    LeRobotDataset v3.0 (``out/meta``, ``out/data``). Returns a summary (paths, counts, token length).
+
+    renderer: a ``FrameRenderer`` of this store's scene to reuse (its compiled program), instead of one built
+    from ``preset``."""
     from tqdm import tqdm
 
     from brainvla_jax import datasets, outputs
@@ -218,8 +222,13 @@ def export_store(store_path, fmt: Format, out, episodes: Sequence[int] | None = 
     spec = datasets.get_dataset(store.dataset)
     eps = select_episodes(store, episodes)
     L = token_length(store, eps)
-    renderer, image_shape = None, None
-    if frames:
+    image_shape = None
+    if not frames:
+        renderer = None
+    elif renderer is not None:
+        e0 = store.episode(eps[0])
+        image_shape = render_frames(renderer, e0["qpos"][:1], e0["mocap_pos"][:1]).shape[1:]
+    else:
         cfg = None
         if preset is not None:
             from brainvla_jax.config import get_pipeline
