@@ -227,7 +227,7 @@ def test_export_cli(debug_stores, tmp_path):
     r = CliRunner().invoke(app, ["export", "--store", str(debug_stores["m2"]), "--format", "rlds", "--out",
                                  str(tmp_path / "x"), "--episodes", "2-3", "--no-frames"])
     assert r.exit_code == 0, r.output
-    res = json.loads(next(ln for ln in r.output.splitlines() if ln.startswith("{")))  # progress goes to stderr
+    res = json.loads(r.output[r.output.rindex('{"format"'):])  # after the progress bar (stderr, mixed in here)
     assert res["episodes"] == 2 and not res["frames"]
     r = CliRunner().invoke(app, ["export", "--store", str(debug_stores["m2"]), "--format", "rlds", "--out",
                                  str(tmp_path / "x"), "--episodes", "2"])
