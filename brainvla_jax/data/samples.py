@@ -12,6 +12,7 @@ the split's busiest window), so the training step compiles once.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -24,6 +25,29 @@ from brainvla_jax.data.episodes import EpisodeStore
 from brainvla_jax.envs.sim import Env
 
 
+def keep_episodes(episodes, fraction: float, session: str, seed: int | None = None) -> np.ndarray:
+    """The episodes of one session that a data fraction keeps (whole episodes, at least one), sorted.
+
+    ``seed`` None: the first ``round(fraction * n)`` in index order (deterministic). An int: a random subset of
+    that size drawn from ``(seed, session)`` (ours, for data-efficiency curves: each seed its own subset). Every
+    trainer (POYO/LSTM cells, stage B, stage C) uses this rule, so one (fraction, seed) keeps the same episodes
+    for all of them.
+
+    >>> keep_episodes([4, 2, 3, 1], 0.5, "s0").tolist()
+    [1, 2]
+    >>> len(keep_episodes(range(10), 0.3, "s0", seed=1))
+    3
+    """
+    eps = np.sort(np.asarray(list(episodes), np.int64))
+    if fraction >= 1 or not len(eps):
+        return eps
+    n = max(1, int(round(fraction * len(eps))))
+    if seed is None:
+        return eps[:n]
+    rng = np.random.default_rng([int(seed), zlib.crc32(str(session).encode())])
+    return np.sort(rng.choice(eps, n, replace=False))
+
+
 @dataclass
 class _Rows:
     rows: np.ndarray        # global bin rows
@@ -31,15 +55,35 @@ class _Rows:
     t_end: np.ndarray       # window end (seconds, session clock)
 
 
+def _fraction_episodes(store: EpisodeStore, splits: Sequence[str], rows: np.ndarray, fraction: float,
+                       seed: int | None) -> list:
+    """Data-efficiency curves: the episodes :func:`keep_episodes` keeps in every session (ours: whole episodes,
+    so no trial is cut). Candidates: the sessions' episodes that hold ``rows`` (seed None, the original rule), or
+    all of the splits' episodes of each session (seeded: the same subset whatever the rows' filter)."""
+    ep = store.row_episode(rows)
+    sess = store.column("episodes", "session")
+    keep: list = []
+    for s in np.unique(sess[np.unique(ep)]):
+        if seed is None:
+            cand = np.unique(ep[sess[ep] == s])
+        else:
+            cand = np.concatenate([store.episode_ids(sp, session=s.decode()) for sp in splits])
+        keep.extend(keep_episodes(cand, fraction, s.decode(), seed))
+    return keep
+
+
 class StoreSampler:
     """Deterministic minibatches of training samples from a split of an episode store.
 
     require_instruction: only bins inside a supported task segment (D1) / a described trial (D2) — the
     samples stage B and C train on; False: every eval-mask bin of every episode (the POYO/LSTM baselines).
+    fraction / subset_seed: keep only :func:`keep_episodes`' episodes of every session (subset_seed None: the
+    first ``fraction``; an int: a seeded random subset of the split's episodes of that session).
     """
 
     def __init__(self, store: EpisodeStore, split: str | Sequence[str], batch_size: int, seed: int = 0,
-                 require_instruction: bool = True, fraction: float = 1.0, buckets=windows.DEFAULT_BUCKETS):
+                 require_instruction: bool = True, fraction: float = 1.0, buckets=windows.DEFAULT_BUCKETS,
+                 subset_seed: int | None = None):
         self.store, self.batch_size, self.seed = store, int(batch_size), int(seed)
         splits = [split] if isinstance(split, str) else list(split)
         rows = []
@@ -56,15 +100,8 @@ class StoreSampler:
         if not 0 < fraction <= 1:
             raise ValueError(f"fraction of training data must be in (0, 1], got {fraction}")
         if fraction < 1 and len(rows):
-            # data-efficiency curves: keep the first `fraction` of episodes of every session (ours: whole
-            # episodes, so no trial is cut; deterministic)
-            ep = store.row_episode(rows)
-            keep_eps = []
-            sess = store.column("episodes", "session")
-            for s in np.unique(sess[np.unique(ep)]):
-                e_s = np.unique(ep[sess[ep] == s])
-                keep_eps.extend(e_s[: max(1, int(round(fraction * len(e_s))))])
-            rows = rows[np.isin(ep, keep_eps)]
+            rows = rows[np.isin(store.row_episode(rows), _fraction_episodes(store, splits, rows, fraction,
+                                                                            subset_seed))]
         if len(rows) == 0:
             raise ValueError(f"no training samples in split(s) {splits} of {store.path} "
                              f"(require_instruction={require_instruction})")

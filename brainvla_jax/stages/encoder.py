@@ -51,7 +51,7 @@ _SAMPLE_NAMES = ("pose", "chunk", "instruction_id", "qpos", "mocap_pos")
 
 
 def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None, resume=False, progress=True,
-            fraction: float = 1.0, force: bool = False):
+            fraction: float = 1.0, force: bool = False, fraction_seed: int | None = None):
     """Train the spike encoder: L = L_action + λ·L_align ("both"), L_action ("action"), or L_align ("align").
 
     The encoder forward runs in JAX under ``jax.vjp``; Z crosses to the frozen torch policy through DLPack,
@@ -78,6 +78,7 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     total = rundir.count(steps, cfg.stage_c_steps)
     fp = rundir.fingerprint("stage_c", config=rundir.config_without(cfg, "stage_c_steps"), objective=objective,
                             data=rundir.store_identity(store), fraction=fraction, seed=0,
+                            **({} if fraction_seed is None else {"fraction_seed": fraction_seed}),  # samples.keep_episodes
                             policy=None if policy_dir is None else rundir.run_identity(policy_dir))
     run = rundir.prepare_run_dir(out, fp, resume=resume, force=force, budget={"steps": total},
                                  artifacts=("ckpt", "ckpt_best", "log.csv", "early_stopping.json", "encoder.json"))
@@ -88,7 +89,7 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     out_dim = policy.cfg.hidden_size
     lang = jnp.asarray(policy.language_targets(list(instr.instructions(store.dataset))))
     state, ecfg = _encoder_state(cfg, store, out_dim, cfg.stage_c_lr)
-    sampler = StoreSampler(store, "train", cfg.stage_c_batch, seed=1, fraction=fraction)
+    sampler = StoreSampler(store, "train", cfg.stage_c_batch, seed=1, fraction=fraction, subset_seed=fraction_seed)
     frames = FrameRenderer(datasets.store_env(store, cfg), crop=True)
     val_batches = _stage_c_val_batches(cfg, store, objective, frames)
     validate = _stage_c_validate_fn(cfg, objective, state, policy, lang, val_batches) if val_batches else None

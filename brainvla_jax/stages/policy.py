@@ -20,13 +20,14 @@ def _vla_config(cfg, store: EpisodeStore):
 
 
 def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fraction: float = 1.0, cfg=None,
-                    split: str = "train", crop: bool = False):
+                    split: str = "train", crop: bool = False, fraction_seed: int | None = None):
     """``batch_fn(step)`` for stage B: full GT frames (stage B crops them at random; ``crop=True``: the
-    evaluation's centre crop), raw proprio, raw action chunks and the segment/trial instruction strings."""
+    evaluation's centre crop), raw proprio, raw action chunks and the segment/trial instruction strings.
+    ``fraction``/``fraction_seed``: the training episodes kept (``data.samples.keep_episodes``)."""
     from brainvla_jax.data import instructions as instr
     from brainvla_jax.data.samples import FrameRenderer, StoreSampler
 
-    sampler = StoreSampler(store, split, batch_size, seed=seed, fraction=fraction)
+    sampler = StoreSampler(store, split, batch_size, seed=seed, fraction=fraction, subset_seed=fraction_seed)
     frames = FrameRenderer(datasets.store_env(store, cfg), crop=crop)
     strings = instr.instructions(store.dataset)
 
@@ -57,9 +58,10 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
 
 
 def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=False, progress=True,
-                 fraction: float = 1.0, force: bool = False):
+                 fraction: float = 1.0, force: bool = False, fraction_seed: int | None = None):
     """`brainvla train-policy` (stage B). Tiny presets start from a randomly initialised policy of the real
-    architecture; paper presets load a local OpenVLA-7B directory (``base``)."""
+    architecture; paper presets load a local OpenVLA-7B directory (``base``). ``fraction``/``fraction_seed``:
+    train on the episodes ``data.samples.keep_episodes`` keeps (the fingerprint records both)."""
     from vla_bridge import stages
     from brainvla_jax.train import rundir
     from vla_bridge.train import StageBConfig, train_stage_b
@@ -88,8 +90,9 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
         if "val" in evb:
             eval_fn = stages.stage_b_eval_fn(tok, store.stats, evb)
     inputs = dict(preset=rundir.config_without(cfg, "stage_b_steps"), data=rundir.store_identity(store),
-                  fraction=fraction)
-    res = train_stage_b(model, tok, stage_b_batches(store, scfg.batch_size, fraction=fraction, cfg=cfg), store.stats, out, scfg,
+                  fraction=fraction, **({} if fraction_seed is None else {"fraction_seed": fraction_seed}))
+    batches = stage_b_batches(store, scfg.batch_size, fraction=fraction, cfg=cfg, fraction_seed=fraction_seed)
+    res = train_stage_b(model, tok, batches, store.stats, out, scfg,
                         resume=resume, base_dir=base, progress=progress, eval_fn=eval_fn,
                         patience=cfg.stage_b_patience, inputs=inputs, force=force)
     final = Path(out) / "final"

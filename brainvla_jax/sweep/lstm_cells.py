@@ -28,13 +28,17 @@ def lstm_config(cfg):
                            else min(50, cfg.baseline_steps_per_epoch))
 
 
-def fraction_mask(arrays: dict, starts: np.ndarray, stops: np.ndarray, fraction: float) -> np.ndarray:
-    """The training mask of one session restricted to its first ``fraction`` of episodes (at least one)."""
+def fraction_mask(arrays: dict, starts: np.ndarray, stops: np.ndarray, fraction: float, session: str = "",
+                  seed: int | None = None, candidates=None) -> np.ndarray:
+    """The training mask of one session restricted to the episodes ``data.samples.keep_episodes`` keeps
+    (``seed`` None: its first ``fraction``; an int: a seeded subset of ``candidates``, default its episodes)."""
     if fraction >= 1:
         return arrays["mask"]
-    eps = np.sort(np.asarray(arrays["episodes"]))
+    from brainvla_jax.data.samples import keep_episodes
+
+    cand = arrays["episodes"] if candidates is None or seed is None else candidates
     keep = np.zeros_like(arrays["mask"])
-    for k in eps[: max(1, int(round(fraction * len(eps))))]:
+    for k in keep_episodes(cand, fraction, session, seed):
         keep[int(starts[k]):int(stops[k])] = True
     return arrays["mask"] & keep
 
@@ -46,9 +50,11 @@ class LSTMData:
     starts: np.ndarray
     stops: np.ndarray
     arrays: dict
+    train_eps: dict = dataclasses.field(default_factory=dict)  # {session: its training-split episodes}
 
-    def train_sessions(self, fraction: float) -> list[tuple]:
-        return [(c, v, fraction_mask(self.arrays[s], self.starts, self.stops, fraction))
+    def train_sessions(self, fraction: float, seed: int | None = None) -> list[tuple]:
+        return [(c, v, fraction_mask(self.arrays[s], self.starts, self.stops, fraction, s, seed,
+                                     self.train_eps.get(s)))
                 for s, (c, v, _) in self.train.items()]
 
 
@@ -59,14 +65,16 @@ def lstm_data(store) -> LSTMData:
     arrays = {s: build.session_arrays(store, s) for s in names}
     tr = {s: (arrays[s]["counts"], arrays[s]["velocity"], arrays[s]["mask"]) for s in build.sessions_of(store, "train")}
     va = [(arrays[s]["counts"], arrays[s]["velocity"], arrays[s]["mask"]) for s in build.sessions_of(store, "val")]
-    return LSTMData(tr, va, store.column("episodes", "start_bin"), store.column("episodes", "stop_bin"), arrays)
+    return LSTMData(tr, va, store.column("episodes", "start_bin"), store.column("episodes", "stop_bin"), arrays,
+                    {s: store.episode_ids("train", session=s) for s in tr})
 
 
-def lstm_fit_sequential(data: LSTMData, cfg, fraction: float, seed: int):
+def lstm_fit_sequential(data: LSTMData, cfg, fraction: float, seed: int, subset_seed: int | None = None):
     """One cell through the single-model trainer :func:`baselines.lstm.train_lstm` -> LSTMState."""
     from brainvla_jax.baselines import lstm
 
-    st, _ = lstm.train_lstm(data.train_sessions(fraction), data.val, lstm_config(cfg), seed=seed, progress=False)
+    st, _ = lstm.train_lstm(data.train_sessions(fraction, subset_seed), data.val, lstm_config(cfg), seed=seed,
+                            progress=False)
     return st
 
 
@@ -92,7 +100,7 @@ def lstm_plan(data: LSTMData, cfg, cell) -> tuple:
     from brainvla_jax.baselines import lstm
 
     lc = lstm_config(cfg)
-    _, _, r = lstm._prepare(data.train_sessions(cell.fraction), lc.window_bins, "train")
+    _, _, r = lstm._prepare(data.train_sessions(cell.fraction, cell.subset_seed), lc.window_bins, "train")
     B = min(lc.batch_size, r.size)
     return B, lc.steps_per_epoch or max(1, r.size // B)
 
@@ -112,7 +120,7 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None):
 
     lc = lstm_config(cfg)
     W = lc.window_bins
-    prepared = [lstm._prepare(data.train_sessions(c.fraction), W, "train") for c in cells]
+    prepared = [lstm._prepare(data.train_sessions(c.fraction, c.subset_seed), W, "train") for c in cells]
     Zva, Yva, rva = lstm._prepare(data.val, W, "val")
     Ztr = prepared[0][0]  # the z-scored counts do not depend on the mask: one shared array
     stats, params0 = [], []

@@ -41,7 +41,7 @@ from brainvla_jax.sweep.spec import Cell, Sweep
 #: variant -> runner(cell, store_path, cell_dir) -> [{"session", "r2", "sr", ...}] (one cell at a time).
 RUNNERS: dict[str, Callable] = {}
 #: Fields of a cell's config that vary inside one program (everything else splits groups).
-IN_PROGRAM = ("seed", "fraction")
+IN_PROGRAM = ("seed", "fraction", "subset_seed")
 
 
 def register_runner(variant: str, runner: Callable) -> None:

@@ -46,6 +46,8 @@ from brainvla_jax.train import rundir
 VARIANTS = ("poyo", "lstm", "mlp")
 #: Axes that are not PipelineConfig fields.
 SPECIAL_AXES = ("variant", "fraction", "seed")
+#: How a fraction < 1 picks its training episodes (``Sweep.subset``).
+SUBSETS = ("first", "seeded")
 _CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(PipelineConfig) if f.name not in ("name", "dataset"))
 
 
@@ -81,6 +83,7 @@ class Cell:
     config: PipelineConfig
     key: dict
     id: str
+    subset_seed: int | None = None  # the seed that draws the fraction's episodes (None: the first fraction)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +94,8 @@ class Sweep:
     axes: {name: [values]} in the order the grid (and the table's columns) follows; fixed: {field: value}
     for every cell; sr: also score the success rate (D2 from the decoded velocities; D1 needs an open-loop
     replay, slower); max_test_episodes: overrides the preset's test-episode cap (None: the preset's).
+    subset: which training episodes a fraction < 1 keeps in every session: ``"first"`` (the first fraction, the
+    same for every seed) or ``"seeded"`` (a random subset drawn by the cell's seed: ``data.samples.keep_episodes``).
     """
 
     store: str
@@ -101,8 +106,12 @@ class Sweep:
     name: str = "sweep"
     sr: bool = True
     variants: tuple[str, ...] = VARIANTS
+    subset: str = "first"
 
     def __post_init__(self):
+        if self.subset not in SUBSETS:
+            raise ValueError(f"Sweep.subset must be one of {', '.join(SUBSETS)}, got {self.subset!r}."
+                             f"{did_you_mean(str(self.subset), SUBSETS)}")
         if self.dataset not in ("h1", "m2"):
             raise ValueError(f"Sweep.dataset must be 'h1' or 'm2', got {self.dataset!r}.")
         base = get_pipeline(self.preset)  # "did you mean" on unknown presets
@@ -156,10 +165,12 @@ class Sweep:
         out = []
         for axes in self._combos():
             variant, fraction, seed, cfg = self._resolve(axes)
+            sub = seed if self.subset == "seeded" and fraction < 1 else None
+            extra = {} if sub is None else {"subset_seed": sub}  # "first" cells keep their ids
             key = rundir.fingerprint("sweep_cell", variant=variant, fraction=fraction, seed=seed, config=cfg,
-                                     data=dict(data_id), sr=self.sr)
+                                     data=dict(data_id), sr=self.sr, **extra)
             out.append(Cell(axes=axes, variant=variant, fraction=fraction, seed=seed, config=cfg, key=key,
-                            id=f"{variant}-{rundir.digest(key)[:12]}"))
+                            id=f"{variant}-{rundir.digest(key)[:12]}", subset_seed=sub))
         return out
 
     @classmethod

@@ -11,8 +11,9 @@ existing single-model trainer (the reference the vmapped path must equal, and th
   (masked MSE in scaled target units) itself; the equality test guards that they agree.
 - ``mlp``: the "w/o VLA" lightweight decoder (:mod:`brainvla_jax.sweep.mlp`).
 
-A data fraction keeps the first ``fraction`` of the training episodes of every session
-(``StoreSampler(fraction=)``'s rule); a seed sets the initialisation, the step PRNG keys and the data order.
+A data fraction keeps the first ``fraction`` of the training episodes of every session, or with
+``Sweep(subset="seeded")`` a subset drawn by the cell's seed (``data.samples.keep_episodes``); a seed sets the
+initialisation, the step PRNG keys and the data order.
 Every cell of a group reads one shared token array per step (the union of the cells' samples, tokenized once)
 through its own gather indices; targets and normalisation statistics are per cell.
 """
@@ -114,13 +115,15 @@ def poyo_batch(sampler, scale, step: int, idx: np.ndarray | None = None) -> dict
                 target=(b["action"] / scale)[:, None, :].astype(np.float32), target_mask=b["eval_mask"][:, None])
 
 
-def poyo_data(store, cfg, fraction: float, seed: int, token_len: int | None = None) -> POYOData:
+def poyo_data(store, cfg, fraction: float, seed: int, token_len: int | None = None,
+              subset_seed: int | None = None) -> POYOData:
     """One POYO cell's samplers, target scale, validation batches and budget (``_poyo_predict``'s rules)."""
     from brainvla_jax.data.samples import StoreSampler
 
     bs = cfg.poyo_batch_size
     kw = {} if token_len is None else dict(buckets=(token_len,))
-    train = StoreSampler(store, "train", bs, seed=seed, require_instruction=False, fraction=fraction, **kw)
+    train = StoreSampler(store, "train", bs, seed=seed, require_instruction=False, fraction=fraction,
+                         subset_seed=subset_seed, **kw)
     val = StoreSampler(store, "val", bs, seed=1, require_instruction=False, **kw)
     vel = store.column("bins", "action")
     scale = np.nanstd(vel[train.data.rows], axis=0) + 1e-8
@@ -159,11 +162,12 @@ def poyo_token_len(store, cfg) -> int:
     return max(tr.token_len, va.token_len)
 
 
-def poyo_fit_sequential(store, cfg, fraction: float, seed: int, token_len: int | None = None):
+def poyo_fit_sequential(store, cfg, fraction: float, seed: int, token_len: int | None = None,
+                        subset_seed: int | None = None):
     """One cell through the single-model trainer :func:`baselines.poyo.train_poyo` -> (model, data)."""
     from brainvla_jax.baselines import poyo
 
-    data = poyo_data(store, cfg, fraction, seed, token_len)
+    data = poyo_data(store, cfg, fraction, seed, token_len, subset_seed)
     model, _ = poyo.train_poyo(data.batch, data.val_batches, poyo_train_config(cfg, store, data, seed))
     return model, data
 
@@ -189,7 +193,7 @@ def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None
     from brainvla_jax.train.state import TrainState, make_optimizer
     from flax import nnx
 
-    data = [poyo_data(store, cfg, c.fraction, c.seed, token_len) for c in cells]
+    data = [poyo_data(store, cfg, c.fraction, c.seed, token_len, c.subset_seed) for c in cells]
     if len({(d.total, d.every) for d in data}) != 1:
         raise ValueError("poyo_fit_group: the cells' budgets differ; group them by poyo_plan first.")
     tcfgs = [poyo_train_config(cfg, store, d, c.seed) for c, d in zip(cells, data)]
@@ -259,7 +263,8 @@ def poyo_plan(store, cfg, cell) -> tuple:
     from brainvla_jax.data.samples import StoreSampler
 
     bs = cfg.poyo_batch_size
-    n = len(StoreSampler(store, "train", bs, require_instruction=False, fraction=cell.fraction))
+    n = len(StoreSampler(store, "train", bs, require_instruction=False, fraction=cell.fraction,
+                         subset_seed=cell.subset_seed))
     spe = max(1, n // bs)
     if cfg.baseline_steps_per_epoch is not None:
         spe = min(spe, cfg.baseline_steps_per_epoch)
