@@ -59,7 +59,7 @@ def test_seeded_fraction_is_one_subset_per_seed_for_every_trainer(debug_stores):
     assert [c.subset_seed for c in seeded] == [0, 1, None, None]
     assert [c.key.get("subset_seed") for c in seeded] == [0, 1, None, None]
     assert [c.id for c in seeded][2:] == [c.id for c in first][2:] and seeded[0].id != first[0].id
-    with pytest.raises(ValueError, match="did you mean 'seeded'"):
+    with pytest.raises(ValueError, match="Did you mean 'seeded'"):
         Sweep(subset="seded", **kw)
 
 
