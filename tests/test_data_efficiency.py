@@ -61,6 +61,12 @@ def test_seeded_fraction_is_one_subset_per_seed_for_every_trainer(debug_stores):
     assert [c.id for c in seeded][2:] == [c.id for c in first][2:] and seeded[0].id != first[0].id
     with pytest.raises(ValueError, match="Did you mean 'seeded'"):
         Sweep(subset="seded", **kw)
+    # BrainVLA models (stage B/C take no seed): one per (config, fraction, subset); fraction 1 shares one
+    from brainvla_jax.sweep.brainvla import model_key
+    from brainvla_jax.train import rundir
+
+    keys = [rundir.digest(model_key(c)) for c in seeded]
+    assert keys[0] != keys[1] and keys[2] == keys[3] and len(set(keys)) == 3
 
 
 @pytest.fixture
