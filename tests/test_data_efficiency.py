@@ -142,3 +142,17 @@ def test_data_efficiency_debug(debug_stores, tmp_path, spies):
         assert (fb["fraction"], fb.get("fraction_seed")) == (fc["fraction"], fc.get("fraction_seed"))
         got.append((fc["fraction"], fc.get("fraction_seed")))
     assert sorted(got, key=repr) == sorted([(0.5, 0), (0.5, 1), (1.0, None)], key=repr)
+
+
+def test_argument_errors(tmp_path):
+    from experiments import data_efficiency as de
+
+    base = ["--preset", "debug", "--out", str(tmp_path), "--jax-cache", "none"]
+    with pytest.raises(ValueError, match="Did you mean 'brainvla'"):
+        de.main(base + ["--methods", "brainvlaa,poyo"])
+    with pytest.raises(ValueError, match="comma-separated numbers"):
+        de.main(base + ["--fractions", "half"])
+    with pytest.raises(ValueError, match="FIELD=VALUE"):
+        de.main(base + ["--fixed", "poyo_steps"])
+    assert de.parse_fixed("poyo_steps=200, lstm_hidden=8,baseline_steps_per_epoch=none") == \
+        {"poyo_steps": 200, "lstm_hidden": 8, "baseline_steps_per_epoch": None}
