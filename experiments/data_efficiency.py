@@ -63,12 +63,14 @@ def parser():
     ap = C.make_parser(__doc__.split("\n")[0], datasets="h1", stages=("store",))
     ap.add_argument("--fractions", default="0.05,0.1,0.25,0.5,1.0", help="fractions of the training episodes")
     ap.add_argument("--seeds", default="0,1,2", help="seeds (each draws its own subset of episodes)")
+    ap.add_argument("--brainvla-seeds", default=None,
+                    help="seeds of the BrainVLA cells (each trains stage B + C; default: --seeds)")
     ap.add_argument("--methods", default="brainvla,poyo,lstm", help="comma-separated subset of brainvla,poyo,lstm")
     ap.add_argument("--fixed", default=None, help="PipelineConfig fields for every cell, e.g. poyo_steps=300")
     return ap
 
 
-def _sweeps(ctx, ds: str, methods, fractions, seeds, fixed: dict) -> list:
+def _sweeps(ctx, ds: str, methods, fractions, seeds, fixed: dict, bv_seeds=None) -> list:
     """(name, Sweep) of the dataset: the baselines (one vmapped program per method) and BrainVLA."""
     from brainvla_jax.sweep import VARIANTS, Sweep
 
@@ -88,7 +90,7 @@ def _sweeps(ctx, ds: str, methods, fractions, seeds, fixed: dict) -> list:
     if "brainvla" in methods:
         out.append(("brainvla", Sweep(store=store, dataset=ds, preset=cfg.name, subset="seeded", name="data_efficiency",
                                       fixed=fixed, variants=VARIANTS + ("brainvla",),
-                                      axes={"variant": ["brainvla"], **axes})))
+                                      axes={"variant": ["brainvla"], **axes, "seed": bv_seeds or seeds})))
     return out
 
 
@@ -116,6 +118,7 @@ def run(args) -> list[dict]:
     ctx = C.context_from_args(args)
     fractions = _values(args.fractions, "fractions")
     seeds = _values(args.seeds, "seeds", int)
+    bv_seeds = None if args.brainvla_seeds is None else _values(args.brainvla_seeds, "brainvla-seeds", int)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
         if m not in LABELS:
@@ -132,7 +135,7 @@ def run(args) -> list[dict]:
     for ds in ctx.datasets:
         d = ctx.dir(ds) / "data_efficiency"
         register_runner(bv.VARIANT, bv.make_runner(ctx.base, progress=ctx.progress, models_dir=d / "brainvla" / "models"))
-        for name, sw in _sweeps(ctx, ds, methods, fractions, seeds, fixed):
+        for name, sw in _sweeps(ctx, ds, methods, fractions, seeds, fixed, bv_seeds):
             for r in run_sweep(sw, d / name, quiet=not ctx.progress, plot=False):
                 rows.append(dict(r, dataset=ds, method=LABELS[r["variant"]]))
     out = ctx.out / "data_efficiency"

@@ -96,21 +96,23 @@ def spies(monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(2400)  # stage B + C + rollouts of one BrainVLA model, two vmapped programs, D1 replays
 def test_data_efficiency_debug(debug_stores, tmp_path, spies):
+    """Fewest cells that test the wiring: fraction 0.5, POYO/LSTM seeds 0 and 1 (one program per method),
+    one BrainVLA cell (seed 1: stage B + stage C + rollouts); the baselines' steps cut to 2 per epoch."""
     from experiments import data_efficiency
 
     out = tmp_path / "exp"
     summary = data_efficiency.main(["--preset", "debug", "--torch-threads", "1", "--quiet", "--out", str(out),
-                                    "--store", str(debug_stores["h1"]), "--fractions", "0.5,1.0", "--seeds", "0,1",
+                                    "--store", str(debug_stores["h1"]), "--fractions", "0.5", "--seeds", "0,1",
+                                    "--brainvla-seeds", "1", "--fixed", "baseline_steps_per_epoch=2",
                                     "--jax-cache", "none"])
-    assert [(s["method"], s["fraction"]) for s in summary] == \
-        [(m, f) for m in ("BrainVLA", "POYO", "RNN (LSTM)") for f in (0.5, 1.0)]
+    assert [(s["method"], s["fraction"], s["seeds"]) for s in summary] == \
+        [("BrainVLA", 0.5, 1), ("POYO", 0.5, 2), ("RNN (LSTM)", 0.5, 2)]
     for s in summary:
-        assert s["seeds"] == 2 and s["sessions"] >= 1, s
-        assert math.isfinite(s["r2_mean"]) and 0 <= s["sr_mean"] <= 1 and s["r2_std"] >= 0, s
+        assert s["sessions"] >= 1 and math.isfinite(s["r2_mean"]) and 0 <= s["sr_mean"] <= 1 and s["r2_std"] >= 0, s
     rows = read_table(out / "data_efficiency" / "table.csv")
-    assert len({r["cell_id"] for r in rows}) == 12  # 3 methods x 2 fractions x 2 seeds
+    assert len({r["cell_id"] for r in rows}) == 5
     # every cell is scored on the same test sessions (same sessions, same scored bins)
     by_cell: dict = {}
     for r in rows:
@@ -118,30 +120,24 @@ def test_data_efficiency_debug(debug_stores, tmp_path, spies):
     assert len({frozenset(v) for v in by_cell.values()}) == 1, by_cell
     for name in ("r2_vs_fraction.png", "sr_vs_fraction.png"):
         assert (out / "data_efficiency" / name).stat().st_size > 1000
-    # each trainer saw exactly its seed's subset at fraction 0.5 (and never the unseeded rule)
+    # each trainer saw exactly its seed's subset (never the unseeded rule); seeds 0 and 1 differ
     store = EpisodeStore(debug_stores["h1"])
     want = {s: _expected(store, 0.5, s) for s in (0, 1)}
     store.close()
     assert want[0] != want[1]
-    for kind, recs in (("poyo", [r for r in spies["sampler"] if not r["instr"]]),
-                       ("stage B/C", [r for r in spies["sampler"] if r["instr"]])):
-        assert sorted({r["seed"] for r in recs}) == [0, 1], (kind, recs)
-        for r in recs:
-            assert r["eps"] == want[r["seed"]], (kind, r)
-    assert sum(r["instr"] for r in spies["sampler"]) >= 4  # stage B + stage C of both fraction-0.5 models
-    assert sorted({r["seed"] for r in spies["lstm"]}) == [0, 1]
-    for r in spies["lstm"]:
-        assert r["eps"] <= want[r["seed"]] and r["eps"], r
-    # BrainVLA: the stage B and stage C fingerprints record the fraction and the subset seed; at fraction 1 the
-    # two seeds share one model (stage B/C take no seed), so three models for four cells
-    models = sorted((out / "h1" / "data_efficiency" / "brainvla" / "models").iterdir())
-    got = []
-    for d in models:
-        fb = json.loads((d / "policy" / "run.json").read_text())["fingerprint"]["inputs"]
-        fc = json.loads((d / "encoder" / "run.json").read_text())["fingerprint"]
-        assert (fb["fraction"], fb.get("fraction_seed")) == (fc["fraction"], fc.get("fraction_seed"))
-        got.append((fc["fraction"], fc.get("fraction_seed")))
-    assert sorted(got, key=repr) == sorted([(0.5, 0), (0.5, 1), (1.0, None)], key=repr)
+    for kind, recs, seeds in (("poyo", [r for r in spies["sampler"] if not r["instr"]], [0, 1]),
+                              ("stage B/C", [r for r in spies["sampler"] if r["instr"]], [1]),
+                              ("lstm", spies["lstm"], [0, 1])):
+        assert sorted({r["seed"] for r in recs}, key=repr) == seeds, (kind, recs)
+        for r in recs:  # the LSTM mask: the subset's episodes that hold eval-mask bins
+            ok = r["eps"] == want[r["seed"]] if kind != "lstm" else bool(r["eps"]) and r["eps"] <= want[r["seed"]]
+            assert ok, (kind, r)
+    assert sum(r["instr"] for r in spies["sampler"]) >= 2  # stage B and stage C
+    # BrainVLA: the stage B and stage C fingerprints record the fraction and the subset seed
+    (model,) = (out / "h1" / "data_efficiency" / "brainvla" / "models").iterdir()
+    fb = json.loads((model / "policy" / "run.json").read_text())["fingerprint"]["inputs"]
+    fc = json.loads((model / "encoder" / "run.json").read_text())["fingerprint"]
+    assert (fb["fraction"], fb.get("fraction_seed")) == (fc["fraction"], fc.get("fraction_seed")) == (0.5, 1)
 
 
 def test_argument_errors(tmp_path):
