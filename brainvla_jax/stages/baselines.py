@@ -233,16 +233,19 @@ def poyo_batch(sampler, scale, step: int, idx: np.ndarray | None = None) -> dict
                 target=(b["action"] / scale)[:, None, :].astype(np.float32), target_mask=b["eval_mask"][:, None])
 
 
-def poyo_data(store, cfg, fraction: float = 1.0, seed: int = 0, token_len: int | None = None) -> POYOData:
+def poyo_data(store, cfg, fraction: float = 1.0, seed: int = 0, token_len: int | None = None,
+              subset_seed: int | None = None) -> POYOData:
     """POYO's training sampler (``fraction`` of the training episodes, data order from ``seed``), target scale,
     fixed validation batches and budget: ``baseline_epochs`` × an epoch (capped at ``baseline_steps_per_epoch``),
     validated once an epoch, or ``poyo_steps`` validated every ``poyo_eval_every`` (ours: CPU presets' budget
-    from learning curves). ``token_len`` forces one token bucket (vmapped sweep cells share a shape)."""
+    from learning curves). ``token_len`` forces one token bucket (vmapped sweep cells share a shape);
+    ``subset_seed`` picks which episodes a fraction keeps (None: the first of every session, ``StoreSampler``)."""
     from brainvla_jax.data.samples import StoreSampler
 
     bs = cfg.poyo_batch_size
     kw = {} if token_len is None else dict(buckets=(token_len,))
-    train = StoreSampler(store, "train", bs, seed=seed, require_instruction=False, fraction=fraction, **kw)
+    train = StoreSampler(store, "train", bs, seed=seed, require_instruction=False, fraction=fraction,
+                         subset_seed=subset_seed, **kw)
     val = StoreSampler(store, "val", bs, seed=1, require_instruction=False, **kw)
     vel = store.column("bins", "action")
     scale = np.nanstd(vel[train.data.rows], axis=0) + 1e-8
