@@ -85,6 +85,11 @@ class PipelineConfig:
     lambda_align: float = 0.01
     stage_c_val_batches: int = 4      # fixed validation batches evaluated every ckpt_every steps
     stage_c_patience: int | None = 6  # evaluations without improvement before stopping (paper: silent; ours)
+    # (ours) cross-session drift augmentation of stage C's training spike windows (data.augment.drift_augment;
+    # docs/method.md "Session 2026-12-15 (3)"): per sample, each unit silent with probability stage_c_unit_dropout
+    # and a fraction stage_c_unit_swap of the units swapped pairwise; 0 = off (the paper, and every preset today)
+    stage_c_unit_dropout: float = 0.0
+    stage_c_unit_swap: float = 0.0
     ckpt_every: int = 500
     baseline_epochs: int = 30
     baseline_patience: int = 6
@@ -122,6 +127,9 @@ class PipelineConfig:
         if self.baseline_norm not in ("train", "calibration", "session"):
             raise ValueError(f"PipelineConfig.baseline_norm must be 'train', 'calibration' or 'session', got "
                              f"{self.baseline_norm!r}")
+        if not (0.0 <= self.stage_c_unit_dropout < 1.0 and 0.0 <= self.stage_c_unit_swap <= 1.0):
+            raise ValueError(f"PipelineConfig.stage_c_unit_dropout must be in [0, 1) and stage_c_unit_swap in [0, 1], "
+                             f"got {self.stage_c_unit_dropout} and {self.stage_c_unit_swap} (0 turns each off)")
         for f_ in ("baseline_calib_bins", "stage_b_steps", "stage_b_batch", "stage_c_steps", "stage_c_batch", "rollout_batch"):
             if getattr(self, f_) < 1:
                 raise ValueError(f"PipelineConfig.{f_} must be ≥ 1, got {getattr(self, f_)}")

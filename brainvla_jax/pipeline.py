@@ -12,7 +12,7 @@ import time
 import warnings
 from pathlib import Path
 
-from brainvla_jax import report
+from brainvla_jax import outputs, report
 from brainvla_jax.stages import baselines as baselines_stage
 from brainvla_jax.stages import build, encoder, policy, rollout
 from brainvla_jax.stages.cache import FAMILIES
@@ -25,7 +25,9 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     NDT2-style, NoMAD-inspired, SPINT, NDT3-style) on the same test sessions.
 
     preset "tiny" runs the pipeline presets tiny-d1 / tiny-d2 on the simulator's tiny tree; "debug" is the
-    seconds-scale version the tests run. Writes ``table1.md/.csv``, ``report.json`` and per-stage folders.
+    seconds-scale version the tests run. Writes ``table1.md/.csv`` (Table 1 with the oracle row, and the
+    instruction retrieval under it in the Markdown), ``report.json`` (rows, retrieval, timings) and per-stage
+    folders.
     """
     from brainvla_jax import evaluate
     from brainvla_jax.config import get_pipeline
@@ -49,14 +51,17 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     if not (data / "brainvla_synthetic.json").exists():
         synthetic.write_synthetic(data, preset=preset, datasets=tuple(datasets), seed=seed, progress=progress)
     tick("synth", t0)
-    rows = []
+    rows, retrieval = [], {}
     for ds in datasets:
-        rows += _dataset_rows(get_pipeline(FAMILIES[preset][ds]), data, ds, out / ds, baselines, progress, tick)
+        ds_rows, retrieval[ds] = _dataset_rows(get_pipeline(FAMILIES[preset][ds]), data, ds, out / ds, baselines,
+                                               progress, tick)
+        rows += ds_rows
     timings["total"] = round(time.time() - t_all, 1)
     for r in rows:
         r["dataset"] = report.LABEL.get(r["dataset"], r["dataset"])
     md, csv = evaluate.write_table(rows, out, "table1", title="Table 1 on the embedded default (synthetic FALCON, tiny VLA)")
-    evaluate.save_json(dict(rows=rows, timings=timings, preset=preset), out / "report.json")
+    outputs.write_text(md, md.read_text() + retrieval_markdown(retrieval), "report table")
+    evaluate.save_json(dict(rows=rows, retrieval=retrieval, timings=timings, preset=preset), out / "report.json")
     report.plot_table1(rows, out / "table1.png")
     report.loss_curves({ds: out / ds for ds in datasets}, out / "loss_curves.png",
                        title="training curves (baselines, stage B, stage C)")
@@ -65,8 +70,9 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     return rows
 
 
-def _dataset_rows(cfg, data: Path, ds: str, d: Path, baselines, progress: bool, tick) -> list[dict]:
-    """One dataset of the quickstart: its store, baselines, stage B, stage C and causal rollouts (rows)."""
+def _dataset_rows(cfg, data: Path, ds: str, d: Path, baselines, progress: bool, tick) -> tuple[list[dict], dict]:
+    """One dataset of the quickstart: its store, baselines, stage B, stage C, causal rollouts of BrainVLA and
+    of the oracle (rows), and the encoder's instruction retrieval."""
     t0 = time.time()
     store = d / "episodes.h5"
     with warnings.catch_warnings():
@@ -86,4 +92,38 @@ def _dataset_rows(cfg, data: Path, ds: str, d: Path, baselines, progress: bool, 
     rows += rollout.rollout_report(cfg, store, d / "policy", d / "encoder", d / "rollout", split="test",
                                    modality="full", videos=1, progress=progress)
     tick(f"{ds} causal rollout", t0)
-    return rows
+    t0 = time.time()
+    oracle_rows, retrieval = oracle_and_retrieval(cfg, store, d / "policy", d / "encoder", d / "rollout_oracle",
+                                                  progress)
+    tick(f"{ds} oracle rollout + retrieval", t0)
+    return rows + oracle_rows, retrieval
+
+
+#: Table 1's label of the stage-B policy given the true instruction: the upper bound BrainVLA is aligned towards.
+ORACLE = "Oracle (stage B, true instruction)"
+
+
+def oracle_and_retrieval(cfg, store: Path, policy_dir: Path, encoder_dir: Path, out: Path,
+                         progress: bool = False) -> tuple[list[dict], dict]:
+    """The oracle row (issue 11: the trained stage-B policy conditioned on the *true* instruction, rolled out
+    causally on the same test episodes as BrainVLA, report into ``out``) and the instruction retrieval of the
+    trained stage-C encoder ({split: top-1/top-5/n/chance} for the held-out test split and, to show how much of
+    the gap is cross-session drift, the training split). Reuses the trained models; trains nothing."""
+    rows = rollout.rollout_report(cfg, store, policy_dir, None, out, split="test", videos=0, progress=progress,
+                                  method=ORACLE)
+    retrieval = {split: encoder.instruction_retrieval(cfg, store, encoder_dir, policy_dir, split=split)
+                 for split in ("test", "train")}
+    return rows, retrieval
+
+
+def retrieval_markdown(retrieval: dict) -> str:
+    """The retrieval lines under Table 1: one row per dataset, held-out (test) and training top-1 / top-5."""
+    lines = ["", "Instruction retrieval from neural embeddings (stage C encoder; cosine ranking against every "
+             "instruction of the dataset):", "",
+             "| dataset | test top-1 | test top-5 | train top-1 | train top-5 | instructions | chance top-1 |",
+             "|---|---|---|---|---|---|---|"]
+    for ds, r in retrieval.items():
+        te, tr = r["test"], r["train"]
+        lines.append(f"| {report.LABEL.get(ds, ds)} | {te['top1']:.2f} | {te['top5']:.2f} | {tr['top1']:.2f} | "
+                     f"{tr['top5']:.2f} | {te['n_instructions']} | {te['chance_top1']:.2f} |")
+    return "\n".join(lines) + "\n"

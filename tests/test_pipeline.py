@@ -1,11 +1,13 @@
 """Pipeline stages on the debug preset: stage C resumes exactly, errors are clear."""
 
 import dataclasses
+import json
 
 import jax
 import numpy as np
 import pytest
 
+from brainvla_jax import pipeline
 from brainvla_jax.stages import encoder as encoder_stage
 from brainvla_jax.stages import policy as policy_stage
 from brainvla_jax.stages import rollout as rollout_stage
@@ -67,5 +69,17 @@ def test_oracle_and_brain_rollout_reports(debug_stores, policy_dir, tmp_path):
     for f in ("rollout.md", "rollout.csv", "per_dimension_r2.png", "trajectory_example.png", "rollout_full.json"):
         assert (tmp_path / "roll" / f).exists(), f
     assert list((tmp_path / "roll").glob("*.gif"))
-    oracle = rollout_stage.rollout_report(cfg, store, policy_dir, None, tmp_path / "oracle", videos=0, progress=False)
-    assert oracle[0]["method"].startswith("Oracle") and len(oracle) == 1
+    # the quickstart's oracle row + retrieval (issue 11), on the models above: the language-conditioned policy
+    # on the same test episodes (its predictions are not BrainVLA's), and top-1/top-5 on held-out and train samples
+    oracle, retrieval = pipeline.oracle_and_retrieval(cfg, store, policy_dir, tmp_path / "enc", tmp_path / "oracle")
+    assert [r["method"] for r in oracle] == [pipeline.ORACLE] and oracle[0]["n_scored"] == rows[0]["n_scored"]
+    brain = json.loads((tmp_path / "roll" / "rollout_full.json").read_text())
+    orac = json.loads((tmp_path / "oracle" / "rollout_full.json").read_text())
+    key = [(e["session"], e["trial"]) for e in orac["per_episode"]]
+    assert key == [(e["session"], e["trial"]) for e in brain["per_episode"]]
+    assert orac["per_dim_r2"] != brain["per_dim_r2"]  # no encoder: not the BrainVLA rollout relabelled
+    assert set(retrieval) == {"test", "train"}
+    for r in retrieval.values():
+        assert r["n"] == 512 and r["n_instructions"] == 17 and 0.0 <= r["top1"] < r["top5"] <= 1.0
+    md = pipeline.retrieval_markdown({"m2": retrieval})
+    assert f"| D2 | {retrieval['test']['top1']:.2f} | {retrieval['test']['top5']:.2f} |" in md

@@ -229,7 +229,8 @@ def _stage_c_validate_fn(cfg, objective: str, state, policy, lang, val_batches: 
 
 def _stage_c_batch_fn(cfg, objective: str, sampler, frames):
     """``train_batch(step)``: a sampler batch, or (objective with frames and ``cfg.stage_b_pool > 0``) one drawn
-    from a fixed pool of pre-rendered training samples."""
+    from a fixed pool of pre-rendered training samples; its spike windows drift-augmented when
+    ``cfg.stage_c_unit_dropout`` / ``cfg.stage_c_unit_swap`` are set (validation batches never are)."""
     pool = None
     if objective != "align" and cfg.stage_b_pool > 0:
         # (ours) the stage-B frame pool for stage C too: a fixed set of training samples rendered once (64 at a
@@ -250,7 +251,16 @@ def _stage_c_batch_fn(cfg, objective: str, sampler, frames):
         b["images"] = pool["images"][k]
         return b
 
-    return train_batch
+    if cfg.stage_c_unit_dropout == 0 and cfg.stage_c_unit_swap == 0:
+        return train_batch
+    from brainvla_jax.data.augment import drift_augment
+
+    def augmented_batch(step):
+        # (ours) simulated session drift on the training windows only; seeded by the step, so resume is exact
+        return drift_augment(train_batch(step), np.random.default_rng([7, int(step)]), sampler.n_units,
+                             cfg.stage_c_unit_dropout, cfg.stage_c_unit_swap)
+
+    return augmented_batch
 
 
 class StageCCheckpoints:
