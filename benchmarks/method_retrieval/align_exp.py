@@ -10,6 +10,8 @@ from brainvla_jax.train.loop import make_encoder_step
 from brainvla_jax.align import mean_over_latents
 
 path, target, steps, bs, lr, outcsv = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5]), sys.argv[6]
+drop, swap = (float(sys.argv[7]), float(sys.argv[8])) if len(sys.argv) > 8 else (0.0, 0.0)
+from brainvla_jax.data.augment import drift_augment
 store = EpisodeStore(path)
 ds = store.dataset
 cfg = get_pipeline("tiny-d1" if ds == "h1" else "tiny-d2")
@@ -40,6 +42,8 @@ w.writerow(["step", "align_loss", "logit_scale", "train_top1", "val_top1", "test
 t0 = time.time(); la = []
 for step in range(steps):
     b = tr.batch(step, names=("instruction_id",))
+    if drop or swap:
+        b = drift_augment(b, np.random.default_rng([7, step]), tr.n_units, drop, swap)
     ids = jnp.asarray(b["instruction_id"], jnp.int32)
     batch = dict(unit=jnp.asarray(b["unit"]), time=jnp.asarray(b["time"]), type=jnp.asarray(b["type"]), mask=jnp.asarray(b["mask"]),
                  instruction_ids=ids, z_lang=lang[ids])
