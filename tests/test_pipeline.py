@@ -80,6 +80,6 @@ def test_oracle_and_brain_rollout_reports(debug_stores, policy_dir, tmp_path):
     assert orac["per_dim_r2"] != brain["per_dim_r2"]  # no encoder: not the BrainVLA rollout relabelled
     assert set(retrieval) == {"test", "train"}
     for r in retrieval.values():
-        assert r["n"] == 512 and r["n_instructions"] == 17 and 0.0 <= r["top1"] < r["top5"] <= 1.0
+        assert r["n"] == 512 and r["n_instructions"] == 17 and 0.0 <= r["top1"] <= r["top5"] <= 1.0
     md = pipeline.retrieval_markdown({"m2": retrieval})
     assert f"| D2 | {retrieval['test']['top1']:.2f} | {retrieval['test']['top5']:.2f} |" in md
