@@ -364,18 +364,29 @@ def loss_curves(run_dirs, path: Path, title: str = "") -> Path | None:
             ok = np.isfinite(y)
             if ok.any():
                 ax.plot(x[ok], y[ok], marker="." if ok.sum() < 30 else None, label=k, lw=1)
-        ax.set_title(name, fontsize=8)
-        ax.set_xlabel("step", fontsize=7)
-        ax.tick_params(labelsize=7)
-        ax.legend(fontsize=6)
+        _step_axis(ax, name, 8)
     for ax in list(axs.flat)[n:]:
         ax.axis("off")
+    return _save_panels(plt, fig, path, title)
+
+
+def _step_axis(ax, name: str, size: int) -> None:
+    """Title, "step" x label, small ticks and the legend of one curve panel."""
+    ax.set_title(name, fontsize=size)
+    ax.set_xlabel("step", fontsize=7)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=6)
+
+
+def _save_panels(plt, fig, path: Path, title: str) -> Path:
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     outputs.save_figure(fig, path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
 def training_curves(arms: dict, path: Path, columns: Sequence[str] = ("loss", "action_loss", "align_loss", "val_loss"),
                     title: str = "", marks: dict | None = None) -> Path:
     """Training curves of several arms on one set of panels (one panel per log column, one line per arm).
@@ -401,16 +412,8 @@ def training_curves(arms: dict, path: Path, columns: Sequence[str] = ("loss", "a
             if marks and lab in marks:
                 ax.axvline(marks[lab], color=colour, ls="--", lw=0.8)
     for ax, col in zip(axs[0], columns):
-        ax.set_title(col, fontsize=9)
-        ax.set_xlabel("step", fontsize=7)
-        ax.tick_params(labelsize=7)
-        ax.legend(fontsize=6)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    outputs.save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+        _step_axis(ax, col, 9)
+    return _save_panels(plt, fig, path, title)
 
 
 # --------------------------------------------------------------------------------------------------------------
