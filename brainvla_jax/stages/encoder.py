@@ -120,7 +120,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     outputs.write_json(out / "encoder.json", dict(preset=cfg.encoder, out_dim=out_dim, n_units=ecfg.n_units,
                                                   objective=objective, steps=int(state.step), policy=str(policy_dir),
                                                   best_step=hist.best_step, best_val_loss=hist.best_value,
-                                                  init_from=None if init_from is None else str(init_from)),
+                                                  # only when warm-started: a fresh run's record is unchanged
+                                                  **({} if init_from is None else {"init_from": str(init_from)})),
                        lock=False)
     store.close()
     return {"step": int(state.step), "best_step": hist.best_step, "best_val_loss": hist.best_value, **m}
