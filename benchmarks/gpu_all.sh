@@ -19,5 +19,7 @@ f env ${T_ENV:-90} python3 benchmarks/env_bench.py --scenes d1,d2 --batches ${EN
 f rollout ${T_ROLLOUT:-90} python3 benchmarks/rollout_bench.py --store .whl/bench_h1.h5 --batches ${ROLL_BATCHES:-256,1024,4096} --queries 16 --cpu-worlds 128 --out "$R/rollout.json"
 f enc ${T_ENC:-70} python3 benchmarks/encoder_bench.py --out "$R/enc.json"
 f rollvla ${T_ROLLVLA:-110} python3 benchmarks/rollout_bench.py --store .whl/bench_h1.h5 --batches 256 --queries 16 --encoder paper --torch-policy paper --torch-batches 16,64 --cpu-worlds 16 --out "$R/rollout_vla.json"
+f vlacg ${T_VLACG:-140} python3 benchmarks/vla_bench.py --cuda-graphs --batches ${VLACG_BATCHES:-1,32} --no-train --out "$R/vla_cg.json"
+f vlacomp ${T_VLACOMP:-200} python3 benchmarks/vla_bench.py --compile --batches ${VLACOMP_BATCHES:-32} --no-train --out "$R/vla_compile.json"
 f sweep ${T_SWEEP:-60} python3 benchmarks/sweep_bench.py --ks ${SWEEP_KS:-1,4,8} --steps ${SWEEP_STEPS:-30} --store .whl/bench_m2.h5 --json "$R/sweep.json"
 tar -C "$R/.." -czf "${OUT:-/tmp/out}/gpu_results.tgz" r && rm -rf "$R"

@@ -46,7 +46,7 @@ def main(argv=None) -> dict:
 
     from brainvla_jax.config import get_pipeline
     from brainvla_jax.data.episodes import EpisodeStore
-    from brainvla_jax.sweep import Sweep, trainers
+    from brainvla_jax.sweep import Sweep, engine, trainers
 
     store_path = _store(a.store)
     store = EpisodeStore(store_path)
@@ -63,15 +63,37 @@ def main(argv=None) -> dict:
                fixed={"poyo_steps": 1, "poyo_eval_every": 1}).cells({})
     trainers.poyo_fit_group(store, warm, wc, token_len=L)
     trainers.poyo_fit_sequential(store, warm, 1.0, 0, token_len=L)
+    # the vmapped arm's step calls, timed one by one (blocking): the first holds the compilation, the rest
+    # are the steady state; the program's compile count says whether a shape changed between steps
+    calls, progs = [], []
+    step0 = engine.CellProgram.step
+
+    def timed_step(self, *args):
+        t = time.perf_counter()
+        out = step0(self, *args)
+        jax.block_until_ready(out)
+        calls.append(time.perf_counter() - t)
+        if self not in progs:
+            progs.append(self)
+        return out
+
     for K in [int(k) for k in a.ks.split(",")]:
         sw = Sweep(store=store_path, dataset=store.dataset, preset=a.preset,
                    axes={"variant": ["poyo"], "seed": list(range(K))}, fixed=fixed)
         cells = sw.cells({})
         cfg = cells[0].config
+        calls.clear(), progs.clear()
+        engine.CellProgram.step = timed_step
         t0 = time.perf_counter()
-        st, _ = trainers.poyo_fit_group(store, cfg, cells, token_len=L)
-        jax.block_until_ready(st)
+        try:
+            st, _ = trainers.poyo_fit_group(store, cfg, cells, token_len=L)
+            jax.block_until_ready(st)
+        finally:
+            engine.CellProgram.step = step0
         t_vm = time.perf_counter() - t0
+        steady = sorted(calls[1:]) or [float("nan")]
+        split = dict(vmapped_first_step_s=round(calls[0], 3), vmapped_step_ms_median=round(1e3 * steady[len(steady) // 2], 2),
+                     vmapped_steps_s=round(sum(calls[1:]), 3), vmapped_compiles=progs[0]._step._cache_size())
         t0 = time.perf_counter()
         for c in cells:
             m, _ = trainers.poyo_fit_sequential(store, cfg, c.fraction, c.seed, token_len=L)
@@ -79,9 +101,11 @@ def main(argv=None) -> dict:
         t_seq = time.perf_counter() - t0
         row = dict(K=K, vmapped_s=round(t_vm, 2), sequential_s=round(t_seq, 2), speedup=round(t_seq / t_vm, 2),
                    vmapped_cell_steps_per_s=round(K * a.steps / t_vm, 2),
-                   sequential_cell_steps_per_s=round(K * a.steps / t_seq, 2))
+                   sequential_cell_steps_per_s=round(K * a.steps / t_seq, 2), **split)
         res["runs"].append(row)
-        print(f"K={K:3d}  vmapped {t_vm:7.1f} s  sequential {t_seq:7.1f} s  speed-up x{t_seq / t_vm:.2f}", flush=True)
+        print(f"K={K:3d}  vmapped {t_vm:7.1f} s (first step {split['vmapped_first_step_s']:.1f} s, then "
+              f"{split['vmapped_step_ms_median']:.1f} ms/step, {split['vmapped_compiles']} compile(s))  "
+              f"sequential {t_seq:7.1f} s  speed-up x{t_seq / t_vm:.2f}", flush=True)
     res["load_average_end"] = os.getloadavg()
     store.close()
     if a.json:

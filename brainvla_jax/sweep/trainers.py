@@ -82,6 +82,16 @@ def _union(rows_per_cell: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]
     return u, np.stack([np.searchsorted(u, r) for r in rows_per_cell]).astype(np.int32)
 
 
+def _pad_rows(shared: dict, n: int) -> dict:
+    """The shared arrays padded (zeros) to ``n`` rows: one static shape for the vmapped step.
+
+    The union's length changes from step to step with the number of rows the cells happen to share, and every
+    new length would recompile the step (cheap on CPU, seconds each on XLA:GPU: the K = 4 regression of
+    docs/benchmarks.md). No cell's gather index points into the padding.
+    """
+    return {k: np.concatenate([v, np.zeros((n - len(v),) + v.shape[1:], v.dtype)]) for k, v in shared.items()}
+
+
 def _take(shared, idx):
     return jax.tree.map(lambda x: x[idx], shared)
 
@@ -174,7 +184,7 @@ def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None
         rows = [sp.data.rows[i] for sp, i in zip(samplers, idx)]
         u, gather = _union(rows)
         fidx = np.searchsorted(full.data.rows, u)
-        shared = full.tokens(fidx)
+        shared = _pad_rows(full.tokens(fidx), sum(len(r) for r in rows))
         arr = store.bins(u, ("action", "eval_mask"))
         per_cell = {"idx": gather,
                     "target": np.stack([(arr["action"][g] / sc)[:, None, :].astype(np.float32)
