@@ -191,8 +191,7 @@ def plot_report(store: EpisodeStore, scored: dict, results: dict, out: Path):
 def save_videos(store: EpisodeStore, result, out: Path, n: int = 2, stride: int = 8, env=None):
     """GIF + frame strip of the first ``n`` rolled-out episodes, re-simulated from the predicted actions
     (the env is deterministic, so this reproduces the rollout's states exactly) and rendered."""
-    from brainvla_jax.data import episodes as E
-    from brainvla_jax.data.samples import FrameRenderer
+    from brainvla_jax.envs.sim import FrameRenderer, gt_replay
 
     env = env or datasets.store_env(store)
     frames = FrameRenderer(env, crop=True)
@@ -202,7 +201,7 @@ def save_videos(store: EpisodeStore, result, out: Path, n: int = 2, stride: int 
         e = episodes[i]
         L = int(e["length"])
         acts = np.nan_to_num(o["action"][i, :L]).astype(np.float32)
-        rep = E.gt_replay(env.params.env, env.make_init(e), acts)
+        rep = gt_replay(env.params.env, env.make_init(e), acts)
         idx = np.arange(0, L, stride)
         imgs = np.asarray(frames(rep["qpos"][idx], rep["mocap_pos"][idx]))
         gif = out / f"rollout_{e['session']}_trial{int(e['trial'])}.gif"
@@ -215,7 +214,7 @@ def save_videos(store: EpisodeStore, result, out: Path, n: int = 2, stride: int 
 
 def render_episode(store_path, session, episode, out, camera="front"):
     """`brainvla render`: GT replay of one episode as a GIF/MP4 plus a frame strip PNG."""
-    from brainvla_jax.data.samples import FrameRenderer
+    from brainvla_jax.envs.sim import FrameRenderer
 
     store = EpisodeStore(store_path)
     eps = store.episode_ids(session=session) if session else np.arange(len(store))
@@ -249,7 +248,7 @@ def export_frames(store_path, out_dir, max_frames=64):
 
     Each frame is written atomically (outputs.write_image) under one lock on ``out_dir``, so a second export
     into the same folder fails at once and a kill or full disk never leaves a half-written PNG."""
-    from brainvla_jax.data.samples import FrameRenderer
+    from brainvla_jax.envs.sim import FrameRenderer
 
     out_dir = Path(out_dir)
     store = EpisodeStore(store_path)

@@ -121,7 +121,7 @@ MUTANTS: list[Mutant] = [
            ("tests/test_rollout.py::test_second_policy_rollout_of_same_bucket_compiles_nothing",),
            "make_policy_rollout builds its jitted reset/observe/execute once; a second batch compiles nothing"),
     Mutant("gt_replay_measures_before_the_action",
-           (("brainvla_jax/data/episodes.py", "return s2, (s.qpos, s.mocap_pos, scene.measurements(params, s2))",
+           (("brainvla_jax/envs/sim.py", "return s2, (s.qpos, s.mocap_pos, scene.measurements(params, s2))",
              "return s2, (s.qpos, s.mocap_pos, scene.measurements(params, s))"),),
            ("tests/test_scoring.py::test_gt_replay_scores_sr_one_from_recorded_positions",),
            "the store's GT measurements at bin t are those after bin t's action (recorded positions at t + 1)"),

@@ -9,6 +9,7 @@ import pytest
 from brainvla_jax.data import episodes as E
 from brainvla_jax.data import instructions as instr
 from brainvla_jax.data.episodes import EpisodeStore
+from brainvla_jax.stages import build
 
 
 def test_action_chunks_pad_and_mask():
@@ -107,6 +108,6 @@ def test_corrupted_and_mismatched_stores_fail_clearly(tmp_path, debug_stores):
 
 def test_build_requires_training_sessions(tmp_path):
     with pytest.raises(ValueError, match="no training recordings"):
-        E.build_from_recordings({"train": [], "test": []}, tmp_path / "x.h5", dataset="h1")
+        build.build_from_recordings({"train": [], "test": []}, tmp_path / "x.h5", dataset="h1")
     with pytest.raises(ValueError, match="'h1' or 'm2'"):
-        E.build_from_recordings({"train": [object()]}, tmp_path / "x.h5", dataset="h3")
+        build.build_from_recordings({"train": [object()]}, tmp_path / "x.h5", dataset="h3")

@@ -41,7 +41,7 @@ def _renderer(store_path):
     if store_path not in _RENDERERS:
         from brainvla_jax import datasets
         from brainvla_jax.config import get_pipeline
-        from brainvla_jax.data.samples import FrameRenderer
+        from brainvla_jax.envs.sim import FrameRenderer
 
         with EpisodeStore(store_path) as s:
             _RENDERERS[store_path] = FrameRenderer(datasets.store_env(s, get_pipeline("debug-d2")), crop=False)

@@ -4,6 +4,9 @@
   imports with torch blocked);
 - ``brainvla_jax.envs`` imports nothing of the project above it: only the standard library, jax, mujoco,
   numpy, flax and ``envs`` itself;
+- ``brainvla_jax.data`` (readers, windows, samplers, the store format) imports no simulator and nothing above
+  it: of the project only ``data`` itself, ``config``, ``datasets`` and ``outputs`` (DESIGN's first import
+  layer: building a store replays in the env, so it is the stage ``stages.build``);
 - no import circles among ``brainvla_jax`` modules (function-level imports included: a lazy import is still
   a dependency);
 - matplotlib is imported only by the report module.
@@ -29,6 +32,8 @@ ENVS_THIRD_PARTY = {"jax", "jaxlib", "mujoco", "numpy", "flax"}
 #: project modules envs may import: the GL backend's child-process server (numpy + mujoco only, kept at the
 #: package top so that the child does not import brainvla_jax.envs)
 ENVS_PROJECT_EXTRA = {"brainvla_jax._gl_server"}
+#: project modules data may import besides data itself (datasets imports nothing of the project at module level)
+DATA_PROJECT = {"brainvla_jax.config", "brainvla_jax.datasets", "brainvla_jax.outputs"}
 
 
 def _module_name(path: Path) -> str:
@@ -124,6 +129,18 @@ def envs_violations(graph):
     return sorted(bad)
 
 
+def data_violations(graph):
+    bad = []
+    for m, deps in graph.items():
+        if not (m == "brainvla_jax.data" or m.startswith("brainvla_jax.data.")):
+            continue
+        for d in deps:
+            own = d == "brainvla_jax" or d.startswith("brainvla_jax.")
+            if own and not (d in DATA_PROJECT or d == "brainvla_jax.data" or d.startswith("brainvla_jax.data.")):
+                bad.append(f"{m} imports {d}")
+    return sorted(bad)
+
+
 def matplotlib_importers(graph):
     return sorted(m for m, deps in graph.items() if any(_root(d) == "matplotlib" for d in deps))
 
@@ -154,6 +171,10 @@ def test_every_core_module_imports_with_torch_blocked():
 
 def test_envs_imports_nothing_above_it():
     assert envs_violations(import_graph()) == []
+
+
+def test_data_imports_no_simulator_and_nothing_above_it():
+    assert data_violations(import_graph()) == []
 
 
 def test_no_import_circles():
@@ -195,9 +216,16 @@ def test_rules_catch_planted_violations(planted):
         "report.py": "import matplotlib\n",
         "x.py": "from brainvla_jax import y\n",
         "y.py": "def h():\n    from . import x\n",
+        "datasets.py": "",
+        "data/__init__.py": "",
+        "data/s.py": "import numpy\nfrom brainvla_jax.data import w\nfrom brainvla_jax import datasets\n"
+                     "def f():\n    from brainvla_jax.envs import a\n",
+        "data/w.py": "from . import windows\nfrom ..stages import build\n",
     })
     assert torch_importers(g) == ["brainvla_jax.evaluate"]
     assert envs_violations(g) == ["brainvla_jax.envs.a imports brainvla_jax.rollout"]
+    assert data_violations(g) == ["brainvla_jax.data.s imports brainvla_jax.envs.a",
+                                  "brainvla_jax.data.w imports brainvla_jax.stages"]
     cyc = find_cycle(g)
     assert cyc is not None and cyc[0] == cyc[-1]
     assert set(cyc) in ({"brainvla_jax.envs.a", "brainvla_jax.rollout"}, {"brainvla_jax.x", "brainvla_jax.y"})
@@ -206,5 +234,7 @@ def test_rules_catch_planted_violations(planted):
 
 def test_clean_planted_package_passes(planted):
     g = planted({"envs/__init__.py": "import functools, jax, mujoco\nfrom . import b\n", "envs/b.py": "import flax\n",
-                 "rollout.py": "from brainvla_jax import envs\n"})
+                 "rollout.py": "from brainvla_jax import envs\n", "data/__init__.py": "from . import c\n",
+                 "config.py": "", "outputs.py": "", "data/c.py": "import h5py\nfrom brainvla_jax import config, outputs\n"})
     assert torch_importers(g) == [] and envs_violations(g) == [] and find_cycle(g) is None
+    assert data_violations(g) == []

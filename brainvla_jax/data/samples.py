@@ -16,13 +16,10 @@ import zlib
 from dataclasses import dataclass
 from typing import Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from brainvla_jax.data import windows
 from brainvla_jax.data.episodes import EpisodeStore
-from brainvla_jax.envs.sim import Env
 
 
 def keep_episodes(episodes, fraction: float, session: str, seed: int | None = None) -> np.ndarray:
@@ -159,25 +156,3 @@ class StoreSampler:
             out.update(self.tokens(idx))
         out["rows"] = self.data.rows[idx]
         return out
-
-
-class FrameRenderer:
-    """Render policy observations (uint8 [B, 224, 224, 3]) from stored GT states, jitted once per batch size.
-
-    crop=True: the evaluation view (256² render, 90 % area centre crop, resize 224), what the rollout policy
-    sees. crop=False: the full 256² frame resized to 224, for stage B, whose OFT augmentation takes a random
-    90 % crop (so training crops are distributed around the evaluation's centre crop, as in OpenVLA-OFT).
-    """
-
-    def __init__(self, env: Env, crop: bool = True):
-        from brainvla_jax.envs import sim
-
-        params = env.params
-        if not crop:  # the full frame resized (stage B random-crops it)
-            params = params.replace(crop_area=1.0)
-        self._fn = jax.jit(jax.vmap(lambda qpos, mocap: sim.observe_qpos(params, qpos, mocap)))
-
-    def __call__(self, qpos, mocap_pos) -> jax.Array:
-        return self._fn(jnp.asarray(qpos, jnp.float32), jnp.asarray(mocap_pos, jnp.float32))
-
-

@@ -407,7 +407,7 @@ def gl_render_qpos(mj_model: mujoco.MjModel, qpos, mocap_pos, camera="front", he
 
 # ---------------------------------------------------------------------------------------------
 # Environment observations: THE render chain (kinematics -> camera/light -> ray cast -> crop). Rollouts,
-# training frames (data.samples.FrameRenderer) and the render command all go through ``render_state`` /
+# training frames (envs.sim.FrameRenderer) and the render command all go through ``render_state`` /
 # ``envs.sim.observe``.
 
 

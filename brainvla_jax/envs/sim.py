@@ -5,8 +5,9 @@
 -> ray cast, or the GL backend) then ``render.observation_transform`` (centre crop of ``crop_area`` of the
 image area, resize to ``obs_size``); with ``SimParams.frames == "white"`` (the component ablation's
 "w/o vision": white images in training and in rollouts) it is a constant white image (uint8 255) instead.
-Rollouts call it per query, ``data.samples.FrameRenderer`` calls :func:`observe_qpos` for stored GT states,
-and the ``render`` command draws its frames through it.
+Rollouts call it per query, :class:`FrameRenderer` calls :func:`observe_qpos` for stored GT states,
+and the ``render`` command draws its frames through it. :func:`gt_replay` replays recorded per-bin actions
+(the store build, the baselines' open-loop replay).
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ from dataclasses import dataclass
 from typing import Mapping
 
 import flax.struct as struct
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from brainvla_jax.envs import base, registry, render, render_params
 
@@ -40,7 +43,7 @@ def observe_qpos(params: SimParams, qpos, mocap_pos):
     """The policy's image of one world at (qpos [nq], mocap_pos [nmocap, 3]): uint8 [obs_size, obs_size, 3].
 
     The one place every frame a policy sees is made (stage B/C training frames through
-    ``data.samples.FrameRenderer`` and its frame pools, rollout observations through :func:`observe`), so
+    :class:`FrameRenderer` and its frame pools, rollout observations through :func:`observe`), so
     ``params.frames == "white"`` whitens all of them."""
     if params.frames == "white":
         return jnp.full((params.obs_size, params.obs_size, 3), 255, jnp.uint8)
@@ -111,3 +114,65 @@ def make_env(scene: str, *, pose_map=None, mode: base.Mode = "kinematic", camera
                                            backend=backend)
     return Env(scene=sc, params=SimParams(env=ep, render=rp, obs_size=int(obs_size), crop_area=float(crop_area),
                                           frames=frames))
+
+
+class FrameRenderer:
+    """Render policy observations (uint8 [B, 224, 224, 3]) from stored GT states, jitted once per batch size.
+
+    crop=True: the evaluation view (256² render, 90 % area centre crop, resize 224), what the rollout policy
+    sees. crop=False: the full 256² frame resized to 224, for stage B, whose OFT augmentation takes a random
+    90 % crop (so training crops are distributed around the evaluation's centre crop, as in OpenVLA-OFT).
+    """
+
+    def __init__(self, env: Env, crop: bool = True):
+        params = env.params
+        if not crop:  # the full frame resized (stage B random-crops it)
+            params = params.replace(crop_area=1.0)
+        self._fn = jax.jit(jax.vmap(lambda qpos, mocap: observe_qpos(params, qpos, mocap)))
+
+    def __call__(self, qpos, mocap_pos) -> jax.Array:
+        return self._fn(jnp.asarray(qpos, jnp.float32), jnp.asarray(mocap_pos, jnp.float32))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# ground-truth replay (the store build, the open-loop replay of the baselines, the trajectory plots)
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(0, int(np.ceil(np.log2(max(n, 1)))))
+
+
+_REPLAY_CACHE: dict = {}
+
+
+def _gt_replay_fn():
+    """jit(params, init, actions [n, D]) -> (qpos [n, nq], mocap [n, nm, 3] before each action, meas after)."""
+    if "fn" not in _REPLAY_CACHE:
+        def run(params, init, actions):
+            scene = registry.scene_of(params)  # static: one lookup per trace
+            s0 = scene.reset(params, init)
+
+            def body(s, a):
+                s2 = scene.step(params, s, a)
+                return s2, (s.qpos, s.mocap_pos, scene.measurements(params, s2))
+
+            _, out = jax.lax.scan(body, s0, actions)
+            return out
+
+        _REPLAY_CACHE["fn"] = jax.jit(run)
+    return _REPLAY_CACHE["fn"]
+
+
+def gt_replay(params, init, actions: np.ndarray) -> dict:
+    """Replay ground-truth per-bin actions [n, D] from ``init``; numpy results for the n bins.
+
+    Returns qpos [n, nq] and mocap_pos [n, nm, 3] of the state *before* each bin's action (what a frame at
+    that bin shows) and the measurements *after* it (what the success criteria read at that bin). The action
+    sequence is zero-padded to a power of two so few lengths compile.
+    """
+    n, d = actions.shape
+    pad = np.zeros((_pow2(n), d), np.float32)
+    pad[:n] = actions
+    qpos, mocap, meas = _gt_replay_fn()(params, init, jnp.asarray(pad))
+    return dict(qpos=np.asarray(qpos)[:n], mocap_pos=np.asarray(mocap)[:n],
+                meas={k: np.asarray(v)[:n] for k, v in meas.items()})

@@ -74,7 +74,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
 
     from brainvla_jax import outputs
     from brainvla_jax.data import instructions as instr
-    from brainvla_jax.data.samples import FrameRenderer, StoreSampler
+    from brainvla_jax.data.samples import StoreSampler
+    from brainvla_jax.envs.sim import FrameRenderer
     from brainvla_jax.train import rundir
     from brainvla_jax.train.checkpoint import Checkpointer, OrbaxCheckpoints
     from brainvla_jax.train.run import LoopConfig, run_loop

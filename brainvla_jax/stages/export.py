@@ -213,7 +213,7 @@ def export_store(store_path, fmt: Format, out, episodes: Sequence[int] | None = 
 
     from brainvla_jax import datasets, outputs
     from brainvla_jax.data import instructions
-    from brainvla_jax.data.samples import FrameRenderer
+    from brainvla_jax.envs.sim import FrameRenderer
 
     if fmt not in ("rlds", "lerobot"):
         raise ValueError(f"--format must be rlds or lerobot, got {fmt!r}")

@@ -25,7 +25,8 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
     evaluation's centre crop), raw proprio, raw action chunks and the segment/trial instruction strings.
     ``fraction``/``fraction_seed``: the training episodes kept (``data.samples.keep_episodes``)."""
     from brainvla_jax.data import instructions as instr
-    from brainvla_jax.data.samples import FrameRenderer, StoreSampler
+    from brainvla_jax.data.samples import StoreSampler
+    from brainvla_jax.envs.sim import FrameRenderer
 
     sampler = StoreSampler(store, split, batch_size, seed=seed, fraction=fraction, subset_seed=fraction_seed)
     frames = FrameRenderer(datasets.store_env(store, cfg), crop=crop)
