@@ -92,7 +92,7 @@ def group_cells(cells: Sequence[Cell], plan: Callable[[Cell], tuple] | None = No
 
 def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None) -> dict[str, list[dict]]:
     """Train and evaluate K cells of one group in one vmapped program: ``{cell.id: rows}``."""
-    from brainvla_jax.sweep import lstm_cells, mlp, trainers
+    from brainvla_jax.sweep import binned_cells, lstm_cells, mlp, trainers
 
     cfg = cells[0].config
     eps = trainers.test_episodes(store, cfg)
@@ -110,6 +110,8 @@ def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None) -> dict[str
         preds = lstm_cells.lstm_decode(store, eps, graphdef, params, ym, ys, lc.window_bins, lc.eval_batch, mesh)
     elif variant == "mlp":
         preds = mlp.fit_decode_group(store, cfg, cells, eps, mesh=mesh)
+    elif variant in binned_cells.VARIANTS:
+        preds = binned_cells.fit_decode_group(store, cfg, cells, mesh=mesh)
     else:
         raise ValueError(f"variant {variant!r} has no JAX trainer and no registered runner; register one with "
                          "brainvla_jax.sweep.run.register_runner.")
@@ -130,7 +132,7 @@ def _mesh():
 
 def plan_of(store, cell: Cell, cache: dict) -> tuple:
     """The part of a cell's program shape that depends on its data (step budget, batch size)."""
-    from brainvla_jax.sweep import lstm_cells, trainers
+    from brainvla_jax.sweep import binned_cells, lstm_cells, trainers
 
     if cell.variant in RUNNERS:
         return ("runner", cell.id)  # one cell at a time
@@ -140,6 +142,11 @@ def plan_of(store, cell: Cell, cache: dict) -> tuple:
         if "lstm" not in cache:
             cache["lstm"] = lstm_cells.lstm_data(store)
         return lstm_cells.lstm_plan(cache["lstm"], cell.config, cell)
+    if cell.variant in binned_cells.VARIANTS:
+        key = ("binned", cell.config.baseline_norm, cell.config.baseline_calib_bins)  # what binned_data reads
+        if key not in cache:
+            cache[key] = binned_cells.binned_data(store, cell.config)
+        return binned_cells.plan(cell.variant, cache[key], cell.config, cell)
     return ()
 
 

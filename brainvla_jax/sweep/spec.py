@@ -41,9 +41,10 @@ from typing import Any, Mapping
 from brainvla_jax.config import PIPELINES, PipelineConfig, did_you_mean, get_pipeline
 from brainvla_jax.train import rundir
 
-#: Trainers a cell can name (``variant``): JAX ones of :mod:`brainvla_jax.sweep.trainers`, plus any name
+#: Trainers a cell can name (``variant``): JAX ones of :mod:`brainvla_jax.sweep.trainers` and the binned Table 1
+#: baselines of :mod:`brainvla_jax.sweep.binned_cells` (named as ``brainvla baselines --which``), plus any name
 #: registered with a per-cell runner (:func:`brainvla_jax.sweep.run.register_runner`, e.g. torch stage B).
-VARIANTS = ("poyo", "lstm", "mlp")
+VARIANTS = ("poyo", "lstm", "mlp", "ndt2", "spint", "ndt3", "nomad", "cyclegan")
 #: Axes that are not PipelineConfig fields.
 SPECIAL_AXES = ("variant", "fraction", "seed")
 #: How a fraction < 1 picks its training episodes (``Sweep.subset``).
