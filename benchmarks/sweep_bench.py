@@ -6,7 +6,12 @@ For each K: the K cells (seeds 0..K-1, same config) trained once as one vmapped,
 compilation and host-side batching (the real data path: ``StoreSampler`` token windows of a debug store).
 Device-agnostic (the default JAX backend; several local devices shard the cell axis); JSON out.
 
+``--variant ndt2|spint|ndt3|nomad``: the same for a binned Table 1 baseline's source training
+(``sweep.binned_cells.fit_group`` vs ``fit_sequential`` = ``train_ndt2`` etc.; one epoch of ``--steps``
+steps (at most 50) and one validation evaluation; the sessions are prepared once, outside both timings).
+
     python benchmarks/sweep_bench.py --ks 1,4,8 --steps 30 --json /tmp/sweep_bench.json
+    python benchmarks/sweep_bench.py --variant ndt2 --ks 4 --steps 20
 """
 
 from __future__ import annotations
@@ -34,6 +39,44 @@ def _store(path: str | None) -> str:
         return str(build.build_store(root / "data", "m2", root / "m2.h5", progress=False))
 
 
+def _arms(variant: str, store, base, steps: int):
+    """(fixed fields, warm-up fixed fields, vmapped arm fn(cells), sequential arm fn(cells)) of one variant."""
+    import jax
+    from flax import nnx
+
+    from brainvla_jax.sweep import binned_cells, trainers
+
+    if variant == "poyo":
+        fixed = {"poyo_steps": steps, "poyo_eval_every": steps}
+        L = trainers.poyo_token_len(store, dataclasses.replace(base, **fixed))
+
+        def vm(cells):
+            st, _ = trainers.poyo_fit_group(store, cells[0].config, cells, token_len=L)
+            jax.block_until_ready(st)
+
+        def seq(cells):
+            for c in cells:
+                m, _ = trainers.poyo_fit_sequential(store, c.config, c.fraction, c.seed, token_len=L)
+                jax.block_until_ready(jax.tree.leaves(m))
+
+        return fixed, {"poyo_steps": 1, "poyo_eval_every": 1}, vm, seq
+    if steps > 50:
+        raise ValueError(f"--steps for a binned variant is one epoch, at most 50 steps; got {steps}.")
+    fixed = {"binned_baseline_epochs": 1, "baseline_steps_per_epoch": steps}
+    data = binned_cells.binned_data(store, dataclasses.replace(base, **fixed))
+
+    def vm(cells):
+        st, _, _ = binned_cells.fit_group(variant, data, cells[0].config, cells)
+        jax.block_until_ready(st)
+
+    def seq(cells):
+        for c in cells:
+            dec, _ = binned_cells.fit_sequential(variant, data, c.config, c.fraction, c.seed)
+            jax.block_until_ready(jax.tree.leaves(nnx.state(dec.model)))
+
+    return fixed, {"binned_baseline_epochs": 1, "baseline_steps_per_epoch": 1}, vm, seq
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ks", default="1,4,8", help="comma-separated numbers of cells")
@@ -41,28 +84,28 @@ def main(argv=None) -> dict:
     ap.add_argument("--preset", default="debug-d2", help="pipeline preset (its encoder preset sizes the model)")
     ap.add_argument("--store", default=None, help="episode store (default: a fresh synthetic debug M2 store)")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--variant", default="poyo", choices=("poyo", "ndt2", "spint", "ndt3", "nomad"),
+                    help="which trainer's cells (default: POYO)")
     a = ap.parse_args(argv)
     import jax
 
     from brainvla_jax.config import get_pipeline
     from brainvla_jax.data.episodes import EpisodeStore
-    from brainvla_jax.sweep import Sweep, engine, trainers
+    from brainvla_jax.sweep import Sweep, engine
 
     store_path = _store(a.store)
     store = EpisodeStore(store_path)
     base = get_pipeline(a.preset)
-    fixed = {"poyo_steps": a.steps, "poyo_eval_every": a.steps}
-    L = trainers.poyo_token_len(store, dataclasses.replace(base, **fixed))
-    res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
+    fixed, warm_fixed, vm_fn, seq_fn = _arms(a.variant, store, base, a.steps)
+    res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "variant": a.variant,
            "n_devices": len(jax.local_devices()), "steps": a.steps, "preset": a.preset,
            "load_average": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "runs": []}
     # untimed warm-up of both arms (one cell, one step): imports, samplers and first-use costs are not
     # billed to whichever arm happens to run first
-    warm = dataclasses.replace(base, poyo_steps=1, poyo_eval_every=1)
-    wc = Sweep(store=store_path, dataset=store.dataset, preset=a.preset, axes={"seed": [0]},
-               fixed={"poyo_steps": 1, "poyo_eval_every": 1}).cells({})
-    trainers.poyo_fit_group(store, warm, wc, token_len=L)
-    trainers.poyo_fit_sequential(store, warm, 1.0, 0, token_len=L)
+    wc = Sweep(store=store_path, dataset=store.dataset, preset=a.preset, axes={"variant": [a.variant], "seed": [0]},
+               fixed=warm_fixed).cells({})
+    vm_fn(wc)
+    seq_fn(wc)
     # the vmapped arm's step calls, timed one by one (blocking): the first holds the compilation, the rest
     # are the steady state; the program's compile count says whether a shape changed between steps
     calls, progs = [], []
@@ -79,15 +122,13 @@ def main(argv=None) -> dict:
 
     for K in [int(k) for k in a.ks.split(",")]:
         sw = Sweep(store=store_path, dataset=store.dataset, preset=a.preset,
-                   axes={"variant": ["poyo"], "seed": list(range(K))}, fixed=fixed)
+                   axes={"variant": [a.variant], "seed": list(range(K))}, fixed=fixed)
         cells = sw.cells({})
-        cfg = cells[0].config
         calls.clear(), progs.clear()
         engine.CellProgram.step = timed_step
         t0 = time.perf_counter()
         try:
-            st, _ = trainers.poyo_fit_group(store, cfg, cells, token_len=L)
-            jax.block_until_ready(st)
+            vm_fn(cells)
         finally:
             engine.CellProgram.step = step0
         t_vm = time.perf_counter() - t0
@@ -95,9 +136,7 @@ def main(argv=None) -> dict:
         split = dict(vmapped_first_step_s=round(calls[0], 3), vmapped_step_ms_median=round(1e3 * steady[len(steady) // 2], 2),
                      vmapped_steps_s=round(sum(calls[1:]), 3), vmapped_compiles=progs[0]._step._cache_size())
         t0 = time.perf_counter()
-        for c in cells:
-            m, _ = trainers.poyo_fit_sequential(store, cfg, c.fraction, c.seed, token_len=L)
-            jax.block_until_ready(jax.tree.leaves(m))
+        seq_fn(cells)
         t_seq = time.perf_counter() - t0
         row = dict(K=K, vmapped_s=round(t_vm, 2), sequential_s=round(t_seq, 2), speedup=round(t_seq / t_vm, 2),
                    vmapped_cell_steps_per_s=round(K * a.steps / t_vm, 2),
