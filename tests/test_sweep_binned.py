@@ -89,7 +89,7 @@ def test_run_sweep_binned_table(m2_store, tmp_path):
     """``run_sweep`` with the binned variants (one batched, CycleGAN+WF per cell): the tidy table."""
     sw = Sweep(store=str(m2_store.path), dataset="m2", preset="debug-d2",
                axes={"variant": ["ndt2", "cyclegan"], "seed": [0, 1]}, fixed=FIXED)
-    rows = run_sweep(sw, tmp_path / "sw", quiet=True, plot=False)
+    rows = run_sweep(sw, tmp_path / "sw", quiet=True, plot=False, mesh=engine.cell_mesh(jax.local_devices()[:2]))
     from brainvla_jax.stages import build
 
     sessions = build.sessions_of(m2_store, "test")
