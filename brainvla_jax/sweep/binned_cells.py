@@ -265,7 +265,8 @@ def _loss_and_filter(name: str):
 
 
 def _predict_last(name: str):
-    """The last-bin prediction its ``make_mse_eval`` scores (NDT3: streaming instead, see ``_stream_eval``)."""
+    """The last-bin prediction its ``make_mse_eval`` scores (NDT3: streaming instead, see ``_stream_parts``).
+    SPINT's is a closure inside ``train_spint`` (not importable), restated here; the equality test guards it."""
     from brainvla_jax.baselines import ndt2, nomad
 
     if name == "spint":
