@@ -76,6 +76,7 @@ def test_cell_budget_is_train_and_decodes(preset, monkeypatch):
     def capture(*a, **kw):
         raise Got(a[3] if len(a) > 3 else kw["budget"])
 
+    assert set(binned_cells.VARIANTS) == set(baselines.BINNED_BASELINES)  # the `--which` names
     cfg = get_pipeline(preset)
     sess = [{"counts": np.zeros((40, 3)), "velocity": np.zeros((40, 2), np.float32), "mask": np.ones(40, bool)}]
     for name, mod in (("ndt2", ndt2), ("spint", spint), ("ndt3", ndt3), ("nomad", nomad)):
