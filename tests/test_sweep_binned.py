@@ -87,10 +87,12 @@ def test_cell_budget_is_train_and_decodes(preset, monkeypatch):
 
 
 def test_run_sweep_binned_table(m2_store, tmp_path):
-    """``run_sweep`` with the binned variants (one batched, CycleGAN+WF per cell): the tidy table."""
+    """``run_sweep`` with the binned variants (one batched, CycleGAN+WF per cell): the tidy table, and its ndt2
+    rows are the scores of the same cells trained one by one."""
     sw = Sweep(store=str(m2_store.path), dataset="m2", preset="debug-d2",
                axes={"variant": ["ndt2", "cyclegan"], "seed": [0, 1]}, fixed=FIXED)
-    rows = run_sweep(sw, tmp_path / "sw", quiet=True, plot=False, mesh=engine.cell_mesh(jax.local_devices()[:2]))
+    # 3 devices: the 2 ndt2 cells get an inactive padding cell
+    rows = run_sweep(sw, tmp_path / "sw", quiet=True, plot=False, mesh=engine.cell_mesh(jax.local_devices()[:3]))
     from brainvla_jax.stages import build
 
     sessions = build.sessions_of(m2_store, "test")
@@ -101,3 +103,15 @@ def test_run_sweep_binned_table(m2_store, tmp_path):
     assert all(np.isfinite(r["r2"]) and 0 <= r["sr"] <= 1 for r in table)
     ndt2 = [r["r2"] for r in table if r["variant"] == "ndt2"]
     assert ndt2[0] != ndt2[-1]  # the two seeds are two models
+    # the seed-1 ndt2 cell's rows = that cell trained alone, decoded and scored (trainers.score_cell)
+    from brainvla_jax.sweep import trainers
+
+    c = [c for c in sw.cells({"dataset": "m2", "content_sha256": m2_store.content_id})
+         if c.variant == "ndt2" and c.seed == 1][0]
+    data = binned_cells.binned_data(m2_store, c.config)
+    dec, _ = binned_cells.fit_sequential("ndt2", data, c.config, c.fraction, c.seed)
+    want = trainers.score_cell(m2_store, trainers.test_episodes(m2_store, c.config),
+                               binned_cells.decode("ndt2", dec, data, c.config, c.seed), True)
+    got = [r for r in rows if r["cell_id"] == c.id]
+    assert [r["session"] for r in got] == [w["session"] for w in want]
+    np.testing.assert_allclose([r["r2"] for r in got], [w["r2"] for w in want], rtol=1e-4, atol=1e-6)
