@@ -33,8 +33,8 @@ def _cells(store, name, **kw):
 def test_vmapped_binned_equals_sequential_trainer(m2_store, monkeypatch, name):
     """Two cells (other fraction, other seed) in one program, sharded over 2 CPU devices, against the
     single-model trainer per cell, compared on the decoded test sessions (NoMAD: after the per-session
-    alignment). Planted: one seed for every cell, or cell 0's batch rows for all, each fail it (checked
-    2026-12-15). The vmapped step compiles once."""
+    alignment). Planted: one seed for every cell (init and step keys) or cell 0's batch rows for all each fail
+    it (checked 2026-12-15 for NDT2-style; the shared rows also for SPINT). The vmapped step compiles once."""
     progs = []
 
     class Recording(engine.CellProgram):

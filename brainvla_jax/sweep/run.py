@@ -13,7 +13,8 @@ unreadable or of another key) is trained. The id is a hash of the key, so a chan
 reuses another config's result; the table holds only the current grid's cells.
 
 Groups: the JAX cells whose configs are equal but for ``seed`` and ``fraction`` (and whose step budgets agree)
-are one vmapped program. Variants with a registered per-cell runner (:func:`register_runner`; e.g. the torch
+are one vmapped program (the binned baselines: :mod:`brainvla_jax.sweep.binned_cells`; ``cyclegan`` cells are
+groups of one). Variants with a registered per-cell runner (:func:`register_runner`; e.g. the torch
 stage B variants) run one cell at a time through it.
 
 Several processes (``jax.distributed``): process 0 decides which cells are pending and broadcasts it; each
