@@ -44,7 +44,12 @@ def falcon_eval(decoder: Decoder = typer.Option(..., help="wiener | lstm | poyo 
                 batch_size: int = typer.Option(1, help="sessions streamed side by side"),
                 json_out: Optional[Path] = typer.Option(None, "--json", help="also write the results as JSON")):
     """Stream recordings bin by bin through FALCON's evaluator; print its R² beside ours."""
-    from vla_bridge import falcon
+    try:
+        from vla_bridge import falcon
+    except ModuleNotFoundError as e:  # the official package missing: the CLI's one-line error with the fix
+        if e.name != "falcon_challenge":
+            raise
+        raise ValueError(str(e)) from e
 
     res = falcon.falcon_eval(decoder.value, data, split.value, dataset=dataset.value, preset=preset,
                              bundle=bundle, save=save, batch_size=batch_size)

@@ -285,3 +285,29 @@ def test_readme_decoder_example_runs(brainvla_m2):
     ns: dict = {}
     exec(compile(code.replace(path, str(bundle)), "README.md", "exec"), ns)
     assert ns["a"].shape == (1, 2) and np.all(np.isfinite(ns["a"]))
+
+
+def test_missing_falcon_package_fails_with_the_fix(tmp_path):
+    """Without falcon-challenge (a setup that skipped it): importing the decoders names the pinned package, and
+    `brainvla falcon-eval` prints that as its one-line error (exit 2) instead of a ModuleNotFoundError traceback."""
+    import subprocess
+    import sys
+
+    code = f"""
+import sys
+sys.modules["falcon_challenge"] = None  # as if not installed
+try:
+    import vla_bridge.falcon_brainvla
+except ModuleNotFoundError as e:
+    assert e.name == "falcon_challenge" and "pip install 'falcon-challenge==1.0.2'" in str(e), str(e)
+    print("import: clear")
+from brainvla_jax.cli import main
+sys.argv = ["brainvla", "falcon-eval", "--decoder", "wiener", "--data", {str(tmp_path)!r}]
+main()
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT,
+                       env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    assert "import: clear" in r.stdout, r.stdout + r.stderr[-3000:]
+    assert r.returncode == 2, r.stderr[-3000:]
+    assert "Error: the FALCON decoders and `brainvla falcon-eval` need the official FALCON package" in r.stderr
+    assert "pip install 'falcon-challenge==1.0.2'" in r.stderr and "Traceback" not in r.stderr

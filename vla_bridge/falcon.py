@@ -23,10 +23,31 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from falcon_challenge.config import FalconConfig, FalconTask
-from falcon_challenge.interface import BCIDecoder
 
-from brainvla_jax import bundles, streaming
+#: the official FALCON package these adapters implement (pinned: its interface and metric code are the reference)
+FALCON_PIN = "falcon-challenge==1.0.2"
+
+
+def require_falcon_challenge() -> None:
+    """Fail with the fix when the official ``falcon-challenge`` package is not installed (it is the product's
+    FALCON interface, evaluator and metrics; ``bash scripts/setup.sh`` installs it, the ``falcon`` extra too)."""
+    import importlib
+
+    try:
+        importlib.import_module("falcon_challenge")
+    except ImportError as e:
+        raise ModuleNotFoundError(
+            "the FALCON decoders and `brainvla falcon-eval` need the official FALCON package, which is not "
+            f"installed here: `pip install '{FALCON_PIN}'` (or `pip install -e '.[falcon]'`; "
+            "`bash scripts/setup.sh` installs it).", name="falcon_challenge") from e
+
+
+require_falcon_challenge()
+
+from falcon_challenge.config import FalconConfig, FalconTask  # noqa: E402
+from falcon_challenge.interface import BCIDecoder  # noqa: E402
+
+from brainvla_jax import bundles, streaming  # noqa: E402
 
 TASKS = {"h1": FalconTask.h1, "m2": FalconTask.m2}
 

@@ -32,11 +32,13 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from falcon_challenge.config import FalconConfig
-from falcon_challenge.interface import BCIDecoder
 
-from brainvla_jax import bundles, streaming
-from vla_bridge.falcon import _task
+from vla_bridge.falcon import _task  # first: it fails with the fix when falcon-challenge is missing
+
+from falcon_challenge.config import FalconConfig  # noqa: E402
+from falcon_challenge.interface import BCIDecoder  # noqa: E402
+
+from brainvla_jax import bundles, streaming  # noqa: E402
 
 KIND = "brainvla"
 
