@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import sys
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -112,14 +113,31 @@ def test_no_tensorboard_without_a_writer_and_errors_when_asked(tmp_path, monkeyp
         loggers.make_loggers(tmp_path, "tensorboard")
 
 
+def _read_scalars(event_file):
+    """(step, tag, value) of every scalar in a TensorBoard event file (TFRecord framing of ``Event`` protos)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    buf, i, out = Path(event_file).read_bytes(), 0, []
+    while i < len(buf):
+        (n,) = struct.unpack("<Q", buf[i:i + 8])
+        ev = event_pb2.Event()
+        ev.ParseFromString(buf[i + 12:i + 12 + n])
+        out += [(ev.step, v.tag, v.simple_value) for v in ev.summary.value]
+        i += 12 + n + 4
+    return out
+
+
 def test_tensorboard_writes_event_files_when_installed(tmp_path):
-    """Not counted as coverage where skipped (neither tensorboardX nor torch's writer in the venv)."""
+    """tensorboardX is in the test extras (scripts/setup.sh --test); the event file is read back, row by row."""
     pytest.importorskip("tensorboardX")
     lg = loggers.TensorBoardLogger(tmp_path / "tb")
-    lg.log({"step": 1, "loss": 0.5})
+    lg.log({"step": 1, "loss": 0.5, "val_r2": None})
+    lg.log({"step": 3, "loss": 0.25, "val_r2": 0.125})
     lg.close()
-    files = list((tmp_path / "tb").glob("events.out.tfevents.*"))
-    assert files and files[0].stat().st_size > 0
+    (f,) = (tmp_path / "tb").glob("events.out.tfevents.*")
+    assert _read_scalars(f) == [(1, "loss", 0.5), (3, "loss", 0.25), (3, "val_r2", 0.125)]
 
 
 def test_wandb_only_when_requested_with_a_clear_error(tmp_path, monkeypatch):
