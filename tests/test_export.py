@@ -235,3 +235,33 @@ def test_export_cli(debug_stores, tmp_path):
     r = CliRunner().invoke(app, ["export", "--store", str(debug_stores["m2"]), "--format", "lerobot", "--out",
                                  str(tmp_path / "y"), "--episodes", "999"])
     assert r.exit_code == 2 and "out of range" in r.output
+
+
+def test_export_renders_at_the_presets_observation_size(debug_stores, tmp_path):
+    """Without a renderer passed in, ``export_store`` builds its own from ``preset`` (`brainvla export --preset`):
+    debug-d2 frames are 112² (the store's own default is the paper's 224²), equal to that preset's full-frame
+    render."""
+    _need("pyarrow")
+    from pathlib import Path
+
+    import pyarrow.parquet as pq
+
+    from brainvla_jax import datasets
+    from brainvla_jax.config import get_pipeline
+    from brainvla_jax.stages.export import RENDER_BATCH, export_store
+
+    res = export_store(debug_stores["m2"], "lerobot", tmp_path / "x", episodes=[1], preset="debug-d2",
+                       progress=False)
+    root = Path(res["out"])
+    info = json.loads((root / "meta" / "info.json").read_text())
+    size = get_pipeline("debug-d2").obs_size
+    with EpisodeStore(debug_stores["m2"]) as s:
+        assert size != datasets.store_env(s, None).params.obs_size  # the test tells preset from default apart
+        e = s.episode(1)
+    assert info["features"]["observation.image"]["shape"][:2] == [size, size]
+    data = pq.read_table(root / info["data_path"].format(chunk_index=0, file_index=0)).to_pydict()
+    idx = np.zeros(RENDER_BATCH, int)
+    want = np.asarray(_renderer(debug_stores["m2"])(e["qpos"][idx], e["mocap_pos"][idx]))[0]
+    got = _png(data["observation.image"][0]["bytes"])
+    assert got.shape == (size, size, 3)
+    np.testing.assert_array_equal(got, want)
