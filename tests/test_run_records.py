@@ -130,11 +130,12 @@ def _read_scalars(event_file):
 
 
 def test_tensorboard_writes_event_files_when_installed(tmp_path):
-    """tensorboardX is in the test extras (scripts/setup.sh --test); the event file is read back, row by row."""
+    """tensorboardX is in the test extras (scripts/setup.sh --test); the event file is read back, row by row
+    (None and NaN, "not computed at this step", are left out)."""
     pytest.importorskip("tensorboardX")
     lg = loggers.TensorBoardLogger(tmp_path / "tb")
     lg.log({"step": 1, "loss": 0.5, "val_r2": None})
-    lg.log({"step": 3, "loss": 0.25, "val_r2": 0.125})
+    lg.log({"step": 3, "loss": 0.25, "val_r2": 0.125, "action_loss": float("nan")})  # NaN: not computed
     lg.close()
     (f,) = (tmp_path / "tb").glob("events.out.tfevents.*")
     assert _read_scalars(f) == [(1, "loss", 0.5), (3, "loss", 0.25), (3, "val_r2", 0.125)]

@@ -18,6 +18,7 @@ A logger is anything with ``log(row)`` (``row``: ``{"step": int, name: float, ..
 from __future__ import annotations
 
 import importlib
+import math
 import os
 import sys
 from pathlib import Path
@@ -65,7 +66,10 @@ def tensorboard_available() -> bool:
 
 
 class TensorBoardLogger:
-    """Scalars of every row (``add_scalar(name, value, step)``) into ``log_dir``'s event files."""
+    """Scalars of every row (``add_scalar(name, value, step)``) into ``log_dir``'s event files.
+
+    A NaN is a metric not computed at that step (e.g. align-only stage C's ``action_loss``): it is left out of the
+    event file (the CSV log keeps it), since TensorBoard would only plot a gap and warn once per value."""
 
     def __init__(self, log_dir: str | os.PathLike):
         writer = _summary_writer()
@@ -78,7 +82,7 @@ class TensorBoardLogger:
     def log(self, row):
         step = int(row["step"])
         for k, v in row.items():
-            if k != "step" and v is not None:
+            if k != "step" and v is not None and not math.isnan(float(v)):
                 self.writer.add_scalar(k, float(v), step)
 
     def close(self):
