@@ -218,6 +218,35 @@ def test_run_sweep_table_cache_and_changed_cell(m2_store, tmp_path, monkeypatch)
     assert all(r["r2"] != 123.0 for r in rows3)
 
 
+def test_finished_groups_stay_cached_when_a_later_group_fails(m2_store, tmp_path, monkeypatch):
+    """Each group's cells are written as soon as the group is done: a crash in the second group (out of memory,
+    a bug, Ctrl-C) loses nothing the first one trained, and the re-run trains only what is missing."""
+    from brainvla_jax.sweep import run as run_mod
+
+    sw = Sweep(store=str(m2_store.path), dataset="m2", preset="debug-d2",
+               axes={"variant": ["lstm"], "lstm_hidden": [8, 16], "seed": [0, 1]}, fixed=LSTM_FIXED)
+    calls = []
+
+    def fake(store, cells, sr, mesh=None, progress=False):  # no training: rows that name their cell
+        calls.append([c.id for c in cells])
+        if len(calls) == 2:
+            raise RuntimeError("the second group crashed")
+        return {c.id: [dict(session="s", r2=0.25, sr=0.5, n_bins=3)] for c in cells}
+
+    monkeypatch.setattr(run_mod, "run_group_jax", fake)
+    out = tmp_path / "sw"
+    with pytest.raises(RuntimeError, match="second group"):
+        run_sweep(sw, out, quiet=True, plot=False)
+    first, second = calls
+    assert len(first) == len(second) == 2 and not set(first) & set(second)
+    assert all((out / "cells" / i / "result.json").is_file() for i in first)
+    assert not any((out / "cells" / i / "result.json").exists() for i in second)
+    calls.append(None)  # the re-run's calls are 4th onward: none raises
+    rows = run_sweep(sw, out, quiet=True, plot=False)
+    assert calls[3:] == [second]  # only the crashed group trains again
+    assert len(rows) == 4 and {r["r2"] for r in rows} == {0.25}
+
+
 # ------------------------------------------------------------------------------------------------------------
 # two jax.distributed CPU processes = one process
 

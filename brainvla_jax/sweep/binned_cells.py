@@ -339,7 +339,7 @@ def _eval_fn(name: str, mcfg, D: int):
     return sse
 
 
-def fit_group(name: str, data: BinnedData, cfg, cells: Sequence, mesh=None):
+def fit_group(name: str, data: BinnedData, cfg, cells: Sequence, mesh=None, progress: bool = False):
     """Train K cells of one binned variant (equal config but for fraction/seed, equal :func:`plan`) in one
     vmapped program, with :func:`binned.train`'s budget, batches, validation and early stopping per cell.
 
@@ -386,9 +386,11 @@ def fit_group(name: str, data: BinnedData, cfg, cells: Sequence, mesh=None):
         chunks, n_val = _mse_chunks(name, setups, bud, pad)
     stop = engine.EarlyStopping(Kp, bud.patience)
     active = np.array([True] * K + [False] * (Kp - K))
+    bar = engine.progress_bar(bud.max_epochs, f"{name} x{K} cells, epochs", progress)
     for epoch in range(bud.max_epochs):
         if not active.any():
             break
+        bar.update(1)
         for j in range(spe):
             draws = [_draw(su.dtr.rows, bud.batch_size, sd, epoch * spe + j, su.extra)
                      for su, sd in zip(psetups, pseeds)]
@@ -407,6 +409,8 @@ def fit_group(name: str, data: BinnedData, cfg, cells: Sequence, mesh=None):
         better = stop.update(vals, (epoch + 1) * spe, active)
         best = prog.select(better, state, best)
         active = active & ~stop.stopped
+        bar.set_postfix(active=int(active[:K].sum()))
+    bar.close()
     final = prog.select(np.array([b is None for b in stop.best]), state, best)  # never improved: the final state
     return final, setups, prog
 
@@ -428,12 +432,13 @@ def decoders(name: str, cfg, states, setups: list, cells: Sequence) -> list:
     return out
 
 
-def fit_decode_group(store, cfg, cells: Sequence, mesh=None, data: BinnedData | None = None) -> list[dict]:
+def fit_decode_group(store, cfg, cells: Sequence, mesh=None, data: BinnedData | None = None,
+                     progress: bool = False) -> list[dict]:
     """Train a group of binned cells (batched where :data:`BATCHED`, else one by one) and decode the test
     sessions: per cell {session: float32 [T, D]}."""
     name = cells[0].variant
     data = data or binned_data(store, cfg)
     if name == "cyclegan":
         return [cyclegan_decode(data, cfg, c) for c in cells]
-    states, setups, _ = fit_group(name, data, cfg, cells, mesh=mesh)
+    states, setups, _ = fit_group(name, data, cfg, cells, mesh=mesh, progress=progress)
     return [decode(name, dec, data, cfg, c.seed) for dec, c in zip(decoders(name, cfg, states, setups, cells), cells)]

@@ -25,6 +25,14 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 
+def progress_bar(total: int, desc: str, enabled: bool):
+    """A tqdm bar over a group's steps or epochs (stderr), or a no-op with the same ``update``/``close``."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step" if "step" in desc else "epoch", disable=not enabled,
+                leave=False)
+
+
 def stack(trees: Sequence[Any]) -> Any:
     """Stack pytrees of equal structure on a new leading axis; static fields come from ``trees[0]``
     (two optax transformations built by the same call are equal in function, not in identity)."""

@@ -105,7 +105,7 @@ def lstm_plan(data: LSTMData, cfg, cell) -> tuple:
     return B, lc.steps_per_epoch or max(1, r.size // B)
 
 
-def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None):
+def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None, progress: bool = False):
     """Train K LSTM cells (equal config but for fraction/seed, equal ``lstm_plan``) in one vmapped program.
 
     Returns (stacked best params [Kp...], graphdef, y_mean [Kp, D] float32, y_scale [Kp] float32); Kp ≥ K
@@ -174,9 +174,11 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None):
     best_val = [float("inf")] * Kp
     bad = [0] * Kp
     active = np.array([True] * K + [False] * (Kp - K))
+    bar = engine.progress_bar(lc.max_epochs, f"lstm x{K} cells, epochs", progress)
     for epoch in range(lc.max_epochs):
         if not active.any():
             break
+        bar.update(1)
         for _ in range(n_steps):
             rows = np.stack([o.next() for o in orders]).astype(np.int32)
             state, _ = prog.step(state, {"Z": Z_d}, {"Y": Ytr_n, "rows": rows}, active)
@@ -196,6 +198,8 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None):
                 bad[c] += 1
         best = prog.select(better, state[0], best)
         active = active & ~np.array([b >= lc.patience for b in bad])
+        bar.set_postfix(active=int(active[:K].sum()))
+    bar.close()
     y_mean = np.stack(pad([s[0] for s in stats])).astype(np.float32)
     y_scale = np.array(pad([s[1] for s in stats]), np.float32)
     return best, graphdef, y_mean, y_scale

@@ -30,7 +30,7 @@ class MLPDecoder(nnx.Module):
         return self.l2(h)[:, None, :].astype(jnp.float32)
 
 
-def fit_decode_group(store, cfg, cells, eps, mesh=None) -> list[dict]:
+def fit_decode_group(store, cfg, cells, eps, mesh=None, progress: bool = False) -> list[dict]:
     """Train K ``mlp`` cells in one program and decode the test episodes: per cell {session: [T, D]}."""
     import numpy as np
 
@@ -38,7 +38,8 @@ def fit_decode_group(store, cfg, cells, eps, mesh=None) -> list[dict]:
 
     mesh = mesh or engine.cell_mesh()
     L = trainers.poyo_token_len(store, cfg)
-    states, data = trainers.poyo_fit_group(store, cfg, cells, mesh=mesh, token_len=L, make_model=MLPDecoder)
+    states, data = trainers.poyo_fit_group(store, cfg, cells, mesh=mesh, token_len=L, make_model=MLPDecoder,
+                                           progress=progress)
     k = int(jax.tree.leaves(states)[0].shape[0])
     scales = np.stack([d.scale for d in data] + [data[0].scale] * (k - len(data)))
     return trainers.poyo_decode(store, eps, trainers.poyo_forward(states, mesh), scales)

@@ -91,8 +91,9 @@ def group_cells(cells: Sequence[Cell], plan: Callable[[Cell], tuple] | None = No
 # training + evaluation of one group (this process's share)
 
 
-def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None) -> dict[str, list[dict]]:
-    """Train and evaluate K cells of one group in one vmapped program: ``{cell.id: rows}``."""
+def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None, progress: bool = False) -> dict[str, list[dict]]:
+    """Train and evaluate K cells of one group in one vmapped program: ``{cell.id: rows}`` (progress: a bar over
+    the group's steps or epochs)."""
     from brainvla_jax.sweep import binned_cells, lstm_cells, mlp, trainers
 
     cfg = cells[0].config
@@ -101,18 +102,18 @@ def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None) -> dict[str
     mesh = mesh or _mesh()
     if variant == "poyo":
         L = trainers.poyo_token_len(store, cfg)
-        states, data = trainers.poyo_fit_group(store, cfg, cells, mesh=mesh, token_len=L)
+        states, data = trainers.poyo_fit_group(store, cfg, cells, mesh=mesh, token_len=L, progress=progress)
         scales = np.stack([d.scale for d in data] + [data[0].scale] * (_lead(states) - len(data)))
         preds = trainers.poyo_decode(store, eps, trainers.poyo_forward(states, mesh), scales)
     elif variant == "lstm":
         d = lstm_cells.lstm_data(store)
         lc = lstm_cells.lstm_config(cfg)
-        params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells, mesh=mesh)
+        params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells, mesh=mesh, progress=progress)
         preds = lstm_cells.lstm_decode(store, eps, graphdef, params, ym, ys, lc.window_bins, lc.eval_batch, mesh)
     elif variant == "mlp":
-        preds = mlp.fit_decode_group(store, cfg, cells, eps, mesh=mesh)
+        preds = mlp.fit_decode_group(store, cfg, cells, eps, mesh=mesh, progress=progress)
     elif variant in binned_cells.VARIANTS:
-        preds = binned_cells.fit_decode_group(store, cfg, cells, mesh=mesh)
+        preds = binned_cells.fit_decode_group(store, cfg, cells, mesh=mesh, progress=progress)
     else:
         raise ValueError(f"variant {variant!r} has no JAX trainer and no registered runner; register one with "
                          "brainvla_jax.sweep.run.register_runner.")
@@ -270,29 +271,29 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, quiet: bool = False, plot
          f"({nproc} process{'es' if nproc > 1 else ''})", quiet or pid != 0)
     cache: dict = {}
     groups = group_cells(pending, lambda c: plan_of(store, c, cache))
-    mine: dict[str, list[dict]] = {}
     for g in groups:
         share = g[pid::nproc]
-        if not share:
-            continue
-        t0 = time.perf_counter()
-        if g[0].variant in RUNNERS:
-            for c in share:
-                d = out / "cells" / c.id
-                d.mkdir(parents=True, exist_ok=True)
-                mine[c.id] = [dict(r) for r in RUNNERS[c.variant](c, sweep.store, d)]
-        else:
-            mine.update(run_group_jax(store, share, sweep.sr, mesh=mesh))
-        _log(f"process {pid}: {g[0].variant} x {len(share)} cells in one program: "
-             f"{time.perf_counter() - t0:.1f} s", quiet)
-    for part in _gather_json(mine):
-        results.update(part)
+        mine: dict[str, list[dict]] = {}
+        if share:
+            t0 = time.perf_counter()
+            if g[0].variant in RUNNERS:
+                for c in share:
+                    d = out / "cells" / c.id
+                    d.mkdir(parents=True, exist_ok=True)
+                    mine[c.id] = [dict(r) for r in RUNNERS[c.variant](c, sweep.store, d)]
+            else:
+                mine.update(run_group_jax(store, share, sweep.sr, mesh=mesh, progress=not quiet and pid == 0))
+            _log(f"process {pid}: {g[0].variant} x {len(share)} cells in one program: "
+                 f"{time.perf_counter() - t0:.1f} s", quiet)
+        for part in _gather_json(mine):  # every process, every group (a collective with several processes)
+            results.update(part)
+        if pid == 0:  # cached as soon as its group is done: a later group's failure loses nothing finished
+            for c in g:
+                outputs.write_json(_cell_file(out, c), {"key": c.key, "axes": c.axes, "rows": results[c.id]},
+                                   "sweep cell result")
     store.close()
     rows = table_rows(cells, results, list(sweep.axes))
     if pid == 0:
-        for c in pending:
-            outputs.write_json(_cell_file(out, c), {"key": c.key, "axes": c.axes, "rows": results[c.id]},
-                               "sweep cell result")
         outputs.write_json(out / "sweep.json", {"spec": dataclasses.asdict(sweep), "cells": [{"id": c.id, "axes": c.axes} for c in cells]},
                            "sweep record")
         write_table(rows, out)

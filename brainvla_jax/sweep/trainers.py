@@ -133,11 +133,13 @@ def _poyo_eval_sse(state, shared, per_cell):
     return jnp.sum(err * m), jnp.sum(m)
 
 
-def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None = None, make_model=None):
+def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None = None, make_model=None,
+                   progress: bool = False):
     """Train K POYO cells (equal config but for fraction/seed, equal budget) in one vmapped program.
 
     make_model(POYOConfig, nnx.Rngs) -> module with POYOReadout's call signature (default POYOReadout; the
     ``mlp`` variant passes its decoder): the loss is ``poyo_mse_loss`` on the same batches either way.
+    progress: a bar over the group's steps (stderr).
 
     Returns (stacked final-best states, [POYOData per cell]); ``stacked`` holds the cell axis first (padding
     cells beyond ``len(cells)`` included).
@@ -177,9 +179,11 @@ def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None
     samplers = pad([d.sampler for d in data])
     scales = pad([d.scale for d in data])
     full = _full_sampler(store, cfg.poyo_batch_size, token_len or samplers[0].token_len)
+    bar = engine.progress_bar(t0.total_steps, f"{cells[0].variant} x{K} cells, steps", progress)
     for s in range(t0.total_steps):
         if not active.any():
             break
+        bar.update(1)
         idx = [sp.indices(s) for sp in samplers]
         rows = [sp.data.rows[i] for sp, i in zip(samplers, idx)]
         u, gather = _union(rows)
@@ -201,6 +205,8 @@ def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None
             better = stop.update(vals, done, active)
             best = prog.select(better, state, best)
             active = active & ~stop.stopped
+            bar.set_postfix(active=int(active[:K].sum()))
+    bar.close()
     any_eval = [b is not None for b in stop.best]
     final = prog.select(np.array([not e for e in any_eval]), state, best)  # no evaluation: the final state
     return final, data

@@ -50,12 +50,29 @@ class ListLogger:
         self.closed = True
 
 
+def _import_without_torch(name: str):
+    """Import ``name`` in a process that has not loaded torch without letting it load torch.
+
+    tensorboardX's writer module runs ``try: import torch`` at import time (only to accept torch tensors), which
+    would load all of torch (≈ 2 s, hundreds of MB) into every JAX-only run just because tensorboardX is
+    installed; the JAX core never imports torch. While ``sys.modules["torch"]`` is None that import fails, and
+    tensorboardX falls back to numpy; the entry is removed afterwards, so a later ``import torch`` works."""
+    if "torch" in sys.modules:
+        return importlib.import_module(name)
+    sys.modules["torch"] = None
+    try:
+        return importlib.import_module(name)
+    finally:
+        if sys.modules.get("torch", 0) is None:
+            del sys.modules["torch"]
+
+
 def _summary_writer():
     """The first importable SummaryWriter class (tensorboardX, then torch's if torch is loaded), or None."""
     # torch's writer only where torch is already loaded (vla_bridge): the JAX core never imports torch
     for mod in ("tensorboardX",) + (("torch.utils.tensorboard",) if "torch" in sys.modules else ()):
         try:
-            return importlib.import_module(mod).SummaryWriter
+            return _import_without_torch(mod).SummaryWriter
         except Exception:  # ImportError, or torch's "TensorBoard logging requires TensorBoard" error
             continue
     return None
