@@ -266,8 +266,8 @@ def quickstart(out: Path = typer.Option(Path("runs/quickstart"), help="output fo
                datasets: str = typer.Option("h1,m2", help="comma-separated: h1, m2"),
                baselines: str = typer.Option("default", help="Table 1 baselines: default (wiener, lstm, poyo) | "
                                              "all (+ cyclegan, ndt2, nomad, spint, ndt3: up to 1,500 steps "
-                                             "each with early stopping; measured 63 min on D2 and over 2 h on D1 "
-                                             "on a 2-core machine at load 14-34, docs/baselines.md)"
+                                             "each with early stopping; measured 8 min on D2 and 26 min on D1 "
+                                             "on a 2-core machine at load 3-7, docs/baselines.md)"
                                              " | a list")):
     """The embedded default end to end: synth → build → train-policy → train-encoder → rollout → report."""
     from brainvla_jax import pipeline
