@@ -62,6 +62,22 @@ def debug_policy_m2(debug_stores, tmp_path_factory):
 _DESELECTED = []
 
 
+@pytest.fixture
+def cell_programs(monkeypatch):
+    """Every ``sweep.engine.CellProgram`` built during the test, in order (for compile-count assertions)."""
+    from brainvla_jax.sweep import engine
+
+    progs = []
+
+    class Recording(engine.CellProgram):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            progs.append(self)
+
+    monkeypatch.setattr(engine, "CellProgram", Recording)
+    return progs
+
+
 def pytest_deselected(items):
     _DESELECTED.extend(items)
 

@@ -95,20 +95,12 @@ def m2_store(debug_stores):
     st.close()
 
 
-def test_vmapped_poyo_equals_sequential_train_poyo(m2_store, monkeypatch):
+def test_vmapped_poyo_equals_sequential_train_poyo(m2_store, cell_programs):
     """2 cells (other fraction, other seed) sharded over the test session's 8 CPU devices (padded) against
     baselines.poyo.train_poyo per cell. Sharing one PRNG key/initialisation across cells, applying one cell's
     samples or target scale to all, or losing a cell's early-stopping best state makes it fail. The vmapped
     step compiles once: a shared batch whose length follows the step's union of rows recompiles (the GPU
     regression of docs/benchmarks.md)."""
-    progs = []
-
-    class Recording(engine.CellProgram):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **kw)
-            progs.append(self)
-
-    monkeypatch.setattr(engine, "CellProgram", Recording)
     cells = _sweep(m2_store.path, "poyo").cells({})
     # (fraction 0.5, seed 0), (0.5, seed 1), (1.0, seed 1): the first two share a row at step 0 only (their
     # union has 11 rows, then 12), so a union-length batch would compile the step twice
@@ -116,7 +108,7 @@ def test_vmapped_poyo_equals_sequential_train_poyo(m2_store, monkeypatch):
     cfg = cells[0].config
     L = trainers.poyo_token_len(m2_store, cfg)
     states, data = trainers.poyo_fit_group(m2_store, cfg, cells, token_len=L)
-    assert len(progs) == 1 and progs[0]._step._cache_size() == 1
+    assert len(cell_programs) == 1 and cell_programs[0]._step._cache_size() == 1
     vb = data[0].val_batches[0]
     tok = [vb[k] for k in trainers.TOKEN_KEYS]
     outs = []

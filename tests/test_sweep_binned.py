@@ -30,25 +30,17 @@ def _cells(store, name, **kw):
 
 
 @pytest.mark.parametrize("name", ["ndt2", "spint", "ndt3", "nomad"])
-def test_vmapped_binned_equals_sequential_trainer(m2_store, monkeypatch, name):
+def test_vmapped_binned_equals_sequential_trainer(m2_store, cell_programs, name):
     """Two cells (other fraction, other seed) in one program, sharded over 2 CPU devices, against the
     single-model trainer per cell, compared on the decoded test sessions (NoMAD: after the per-session
     alignment). Planted: one seed for every cell (init and step keys) or cell 0's batch rows for all each fail
     it (checked 2026-12-15 for NDT2-style; the shared rows also for SPINT). The vmapped step compiles once."""
-    progs = []
-
-    class Recording(engine.CellProgram):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **kw)
-            progs.append(self)
-
-    monkeypatch.setattr(engine, "CellProgram", Recording)
     cells = _cells(m2_store, name)
     cfg = cells[0].config
     data = binned_cells.binned_data(m2_store, cfg)
     got = binned_cells.fit_decode_group(m2_store, cfg, cells, mesh=engine.cell_mesh(jax.local_devices()[:2]),
                                         data=data)
-    assert len(progs) == 1 and progs[0]._step._cache_size() == 1
+    assert len(cell_programs) == 1 and cell_programs[0]._step._cache_size() == 1
     outs = []
     for c, g in zip(cells, got):
         ref, _ = binned_cells.fit_sequential(name, data, cfg, c.fraction, c.seed)
