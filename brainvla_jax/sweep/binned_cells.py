@@ -386,7 +386,7 @@ def fit_group(name: str, data: BinnedData, cfg, cells: Sequence, mesh=None, prog
         chunks, n_val = _mse_chunks(name, setups, bud, pad)
     stop = engine.EarlyStopping(Kp, bud.patience)
     active = np.array([True] * K + [False] * (Kp - K))
-    bar = engine.progress_bar(bud.max_epochs, f"{name} x{K} cells, epochs", progress)
+    bar = engine.progress_bar(bud.max_epochs, f"{name} x{K} cells", "epoch", progress)
     for epoch in range(bud.max_epochs):
         if not active.any():
             break

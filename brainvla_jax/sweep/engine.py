@@ -25,12 +25,11 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 
-def progress_bar(total: int, desc: str, enabled: bool):
-    """A tqdm bar over a group's steps or epochs (stderr), or a no-op with the same ``update``/``close``."""
+def progress_bar(total: int, desc: str, unit: str, enabled: bool):
+    """A tqdm bar over a group's steps or epochs (stderr); disabled, its ``update``/``close`` do nothing."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="step" if "step" in desc else "epoch", disable=not enabled,
-                leave=False)
+    return tqdm(total=total, desc=desc, unit=unit, disable=not enabled, leave=False)
 
 
 def stack(trees: Sequence[Any]) -> Any:

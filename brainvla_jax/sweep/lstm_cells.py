@@ -174,7 +174,7 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None, progress: bo
     best_val = [float("inf")] * Kp
     bad = [0] * Kp
     active = np.array([True] * K + [False] * (Kp - K))
-    bar = engine.progress_bar(lc.max_epochs, f"lstm x{K} cells, epochs", progress)
+    bar = engine.progress_bar(lc.max_epochs, f"lstm x{K} cells", "epoch", progress)
     for epoch in range(lc.max_epochs):
         if not active.any():
             break

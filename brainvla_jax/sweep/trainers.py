@@ -179,7 +179,7 @@ def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None
     samplers = pad([d.sampler for d in data])
     scales = pad([d.scale for d in data])
     full = _full_sampler(store, cfg.poyo_batch_size, token_len or samplers[0].token_len)
-    bar = engine.progress_bar(t0.total_steps, f"{cells[0].variant} x{K} cells, steps", progress)
+    bar = engine.progress_bar(t0.total_steps, f"{cells[0].variant} x{K} cells", "step", progress)
     for s in range(t0.total_steps):
         if not active.any():
             break
