@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from brainvla_jax.config import get_pipeline
 from brainvla_jax.data import samples
 from brainvla_jax.data.episodes import EpisodeStore
 from brainvla_jax.sweep import Sweep, lstm_cells, read_table
@@ -40,7 +41,7 @@ def test_seeded_fraction_is_one_subset_per_seed_for_every_trainer(debug_stores):
             assert 0 < len(want) < len(all_eps)
             poyo = samples.StoreSampler(store, "train", 4, require_instruction=False, fraction=0.5, subset_seed=seed)
             stage_bc = samples.StoreSampler(store, "train", 4, fraction=0.5, subset_seed=seed)
-            d = lstm_cells.lstm_data(store)
+            d = lstm_cells.lstm_data(store, get_pipeline("debug"))
             lstm = set()
             for s, (_, _, m) in zip(d.train, d.train_sessions(0.5, seed)):
                 lstm |= {int(k) for k in d.train_eps[s] if m[d.starts[k]:d.stops[k]].any()}

@@ -128,7 +128,7 @@ def test_vmapped_lstm_equals_sequential_train_lstm(m2_store):
 
     cells = _sweep(m2_store.path, "lstm").cells({})
     cfg = cells[0].config
-    d = lstm_cells.lstm_data(m2_store)
+    d = lstm_cells.lstm_data(m2_store, cfg)
     params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells)
     counts = d.val[0][0]
     outs = []
@@ -136,7 +136,7 @@ def test_vmapped_lstm_equals_sequential_train_lstm(m2_store):
         ref = lstm_cells.lstm_fit_sequential(d, cfg, c.fraction, c.seed)
         got = lstm.LSTMState(params=engine.unstack(params, i), y_mean=ym[i], y_scale=ys[i], graphdef=graphdef,
                              cfg=ref.cfg)
-        a, b = lstm.predict_lstm(ref, counts), lstm.predict_lstm(got, counts)
+        a, b = lstm.predict_lstm(ref, counts, d.norm), lstm.predict_lstm(got, counts, d.norm)
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * np.abs(a).max())
         np.testing.assert_allclose(ys[i], np.asarray(ref.y_scale), rtol=1e-6)
         outs.append(a)
@@ -149,19 +149,61 @@ def test_vmapped_decode_equals_predict_lstm(m2_store):
 
     cells = _sweep(m2_store.path, "lstm").cells({})[:2]
     cfg = cells[0].config
-    d = lstm_cells.lstm_data(m2_store)
+    d = lstm_cells.lstm_data(m2_store, cfg)
     params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells)
     eps = trainers.test_episodes(m2_store, cfg)
     lc = lstm_cells.lstm_config(cfg)
-    preds = lstm_cells.lstm_decode(m2_store, eps, graphdef, params, ym, ys, lc.window_bins, lc.eval_batch,
-                                 engine.cell_mesh())
+    preds = lstm_cells.lstm_decode(m2_store, eps, cfg, graphdef, params, ym, ys, engine.cell_mesh())
     from brainvla_jax.stages import build
 
+    assert cfg.baseline_norm == "train" and d.norm is not None
     for i in range(2):
         st = lstm.LSTMState(params=engine.unstack(params, i), y_mean=ym[i], y_scale=ys[i], graphdef=graphdef, cfg=lc)
         for s, p in preds[i].items():
-            ref = lstm.predict_lstm(st, build.session_arrays(m2_store, s)["counts"])
+            ref = lstm.predict_lstm(st, build.session_arrays(m2_store, s)["counts"], stats=d.norm)
             np.testing.assert_allclose(p, ref, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("norm", ["train", "calibration"])
+def test_sweep_lstm_cell_equals_the_baselines_stage_lstm_row(m2_store, norm, monkeypatch):
+    """A fraction-1 LSTM cell of a sweep predicts the test sessions exactly as the LSTM row of
+    ``stages.baselines`` does with the same config: trained and decoded with the normalisation of
+    ``baseline_norm`` (the causal pooled training statistics by default), never with each test session's own
+    whole-session statistics."""
+    import dataclasses
+
+    from brainvla_jax.stages import baselines as stage
+    from brainvla_jax.stages import build
+
+    # two training sessions (the debug store has one, whose own statistics are the pooled ones): the
+    # validation session trains too, so z-scoring each training session with its own statistics shows
+    real = build.sessions_of
+    monkeypatch.setattr(build, "sessions_of",
+                        lambda st, split: real(st, "train") + real(st, "val") if split == "train" else real(st, split))
+    assert len(build.sessions_of(m2_store, "train")) == 2
+
+    sw = Sweep(store=str(m2_store.path), dataset="m2", preset="debug-d2", axes={"variant": ["lstm"], "seed": [0]},
+               fixed={"baseline_epochs": 2, "baseline_steps_per_epoch": 40, "baseline_norm": norm})
+    cell = sw.cells({})[0]
+    cfg = cell.config
+    assert cfg.baseline_norm == norm and cell.fraction == 1.0 and cell.seed == 0
+    eps = trainers.test_episodes(m2_store, cfg)
+    d = lstm_cells.lstm_data(m2_store, cfg)
+    params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, [cell])
+    got = lstm_cells.lstm_decode(m2_store, eps, cfg, graphdef, params, ym, ys, engine.cell_mesh())[0]
+    arrays = {s: build.session_arrays(m2_store, s) for s in m2_store.sessions}
+    tr = [arrays[s] for s in build.sessions_of(m2_store, "train")]
+    va = [arrays[s] for s in build.sessions_of(m2_store, "val")]
+    want = stage.lstm_decode(cfg, tr, va, {s: arrays[s]["counts"] for s in got}, progress=False)
+    assert set(got) == set(want) and got
+    for s in got:
+        np.testing.assert_allclose(got[s], want[s], rtol=1e-4, atol=1e-5 * np.abs(want[s]).max())
+    if norm != "train":
+        return  # calibration statistics are close to whole-session ones on the stationary synthetic sessions
+    # the control: the same cell z-scored with each test session's own statistics decodes differently
+    own = lstm_cells.lstm_decode(m2_store, eps, dataclasses.replace(cfg, baseline_norm="session"), graphdef,
+                                 params, ym, ys, engine.cell_mesh())[0]
+    assert max(np.abs(own[s] - got[s]).max() for s in got) > 1e-3
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -208,6 +250,27 @@ def test_run_sweep_table_cache_and_changed_cell(m2_store, tmp_path, monkeypatch)
     rows3 = run_sweep(sw2, out, quiet=True)
     assert len(trained) == 2 and trained[1] == [c0.id]
     assert all(r["r2"] != 123.0 for r in rows3)
+
+
+def test_cells_cached_by_an_older_trainer_revision_are_recomputed(tmp_path, monkeypatch):
+    """The LSTM cells cached before the causal-normalisation fix (their key without ``revision``) are not
+    reused; cells of variants without a revision keep their ids."""
+    from brainvla_jax.sweep import run as run_mod
+    from brainvla_jax.sweep import spec
+
+    kw = dict(store="x.h5", dataset="m2", preset="debug-d2", axes={"variant": ["lstm", "poyo"]})
+    new = Sweep(**kw).cells({})
+    assert new[0].key["revision"] == spec.TRAINER_REVISIONS["lstm"] >= 2 and "revision" not in new[1].key
+    monkeypatch.setattr(spec, "TRAINER_REVISIONS", {})
+    old = Sweep(**kw).cells({})
+    assert old[0].id != new[0].id and old[1].id == new[1].id
+    # an old-revision result written under the new cell's id (a hand-copied cache) is still not used
+    p = run_mod._cell_file(tmp_path, new[0])
+    p.parent.mkdir(parents=True)
+    p.write_text(json.dumps({"key": old[0].key, "rows": [{"r2": 0.5}]}))
+    assert run_mod.load_cached(tmp_path, new[0]) is None
+    p.write_text(json.dumps({"key": json.loads(json.dumps(new[0].key)), "rows": [{"r2": 0.5}]}))
+    assert run_mod.load_cached(tmp_path, new[0]) == [{"r2": 0.5}]
 
 
 def test_finished_groups_stay_cached_when_a_later_group_fails(m2_store, tmp_path, monkeypatch):

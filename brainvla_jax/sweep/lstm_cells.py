@@ -51,6 +51,9 @@ class LSTMData:
     stops: np.ndarray
     arrays: dict
     train_eps: dict = dataclasses.field(default_factory=dict)  # {session: its training-split episodes}
+    # (mean [N], std [N]) z-scoring every training and validation session, or None: each with its own
+    # (``stages.baselines.norm_stats`` of the config's ``baseline_norm``)
+    norm: tuple | None = None
 
     def train_sessions(self, fraction: float, seed: int | None = None) -> list[tuple]:
         return [(c, v, fraction_mask(self.arrays[s], self.starts, self.stops, fraction, s, seed,
@@ -58,15 +61,25 @@ class LSTMData:
                 for s, (c, v, _) in self.train.items()]
 
 
-def lstm_data(store) -> LSTMData:
-    from brainvla_jax.stages import build
+def lstm_data(store, cfg) -> LSTMData:
+    """The training and validation sessions of ``store``, normalised as ``cfg.baseline_norm`` says — the rule
+    of the LSTM row of ``stages.baselines`` (default "train": the pooled statistics of the whole training
+    sessions, for every cell whatever its ``fraction``: they are unlabelled activity of the training sessions,
+    fixed before any test bin is seen)."""
+    from brainvla_jax.stages import baselines, build
 
     names = build.sessions_of(store, "train") + build.sessions_of(store, "val")
     arrays = {s: build.session_arrays(store, s) for s in names}
     tr = {s: (arrays[s]["counts"], arrays[s]["velocity"], arrays[s]["mask"]) for s in build.sessions_of(store, "train")}
     va = [(arrays[s]["counts"], arrays[s]["velocity"], arrays[s]["mask"]) for s in build.sessions_of(store, "val")]
+    norm, _ = baselines.norm_stats(cfg, [c for c, _, _ in tr.values()], {})
     return LSTMData(tr, va, store.column("episodes", "start_bin"), store.column("episodes", "stop_bin"), arrays,
-                    {s: store.episode_ids("train", session=s) for s in tr})
+                    {s: store.episode_ids("train", session=s) for s in tr}, norm)
+
+
+def data_key(cfg) -> tuple:
+    """What :func:`lstm_data` reads of a config (the sweep's cache key)."""
+    return ("lstm", cfg.baseline_norm)
 
 
 def lstm_fit_sequential(data: LSTMData, cfg, fraction: float, seed: int, subset_seed: int | None = None):
@@ -74,7 +87,7 @@ def lstm_fit_sequential(data: LSTMData, cfg, fraction: float, seed: int, subset_
     from brainvla_jax.baselines import lstm
 
     st, _ = lstm.train_lstm(data.train_sessions(fraction, subset_seed), data.val, lstm_config(cfg), seed=seed,
-                            progress=False)
+                            progress=False, norm_stats=data.norm)
     return st
 
 
@@ -100,7 +113,7 @@ def lstm_plan(data: LSTMData, cfg, cell) -> tuple:
     from brainvla_jax.baselines import lstm
 
     lc = lstm_config(cfg)
-    _, _, r = lstm._prepare(data.train_sessions(cell.fraction, cell.subset_seed), lc.window_bins, "train")
+    _, _, r = lstm._prepare(data.train_sessions(cell.fraction, cell.subset_seed), lc.window_bins, "train", data.norm)
     B = min(lc.batch_size, r.size)
     return B, lc.steps_per_epoch or max(1, r.size // B)
 
@@ -120,8 +133,8 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None, progress: bo
 
     lc = lstm_config(cfg)
     W = lc.window_bins
-    prepared = [lstm._prepare(data.train_sessions(c.fraction, c.subset_seed), W, "train") for c in cells]
-    Zva, Yva, rva = lstm._prepare(data.val, W, "val")
+    prepared = [lstm._prepare(data.train_sessions(c.fraction, c.subset_seed), W, "train", data.norm) for c in cells]
+    Zva, Yva, rva = lstm._prepare(data.val, W, "val", data.norm)
     Ztr = prepared[0][0]  # the z-scored counts do not depend on the mask: one shared array
     stats, params0 = [], []
     for (Z, Y, r), c in zip(prepared, cells):
@@ -205,22 +218,30 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None, progress: bo
     return best, graphdef, y_mean, y_scale
 
 
-def lstm_decode(store, eps, graphdef, params, y_mean, y_scale, W: int, eval_batch: int, mesh) -> list[dict]:
-    """``predict_lstm`` for K stacked parameter sets at once: per cell {session: float32 [T, D]}."""
+def lstm_decode(store, eps, cfg, graphdef, params, y_mean, y_scale, mesh) -> list[dict]:
+    """``predict_lstm`` for K stacked parameter sets at once: per cell {session: float32 [T, D]}, each test
+    session z-scored as ``cfg.baseline_norm`` says (``stages.baselines.norm_stats``: by default the pooled
+    training-session statistics, so the prediction at bin t depends only on bins ≤ t)."""
     from flax import nnx
 
-    from brainvla_jax.stages import build
+    from brainvla_jax.stages import baselines, build
     from brainvla_jax.baselines import lstm
     from brainvla_jax.baselines.wiener import zscore_stats
 
+    lc = lstm_config(cfg)
+    W, eval_batch = lc.window_bins, lc.eval_batch
+    sessions = sorted({store.episode(int(k))["session"] for k in eps})
+    counts = {s: np.asarray(build.session_arrays(store, s)["counts"], np.float64) for s in sessions}
+    train_counts = [build.session_arrays(store, s)["counts"] for s in build.sessions_of(store, "train")]
+    _, test_st = baselines.norm_stats(cfg, train_counts, counts)
     _, repl = _shardings(mesh)
     fwd = jax.jit(jax.vmap(lambda p, Z, rows: nnx.merge(graphdef, p)(lstm._windows(Z, rows, W)),
                            in_axes=(0, None, None)))
     K = y_mean.shape[0]
     out = [dict() for _ in range(K)]
-    for s in sorted({store.episode(int(k))["session"] for k in eps}):
-        c = np.asarray(build.session_arrays(store, s)["counts"], np.float64)
-        mu, sd = zscore_stats(c)
+    for s in sessions:
+        c = counts[s]
+        mu, sd = zscore_stats(c) if test_st[s] is None else (np.asarray(test_st[s][0]), np.asarray(test_st[s][1]))
         Z = np.concatenate([np.zeros((W - 1, c.shape[1])), (c - mu) / sd]).astype(np.float32)
         T = c.shape[0]
         E = min(eval_batch, max(T, 1))

@@ -106,10 +106,9 @@ def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None, progress: b
         scales = np.stack([d.scale for d in data] + [data[0].scale] * (_lead(states) - len(data)))
         preds = trainers.poyo_decode(store, eps, trainers.poyo_forward(states, mesh), scales)
     elif variant == "lstm":
-        d = lstm_cells.lstm_data(store)
-        lc = lstm_cells.lstm_config(cfg)
+        d = lstm_cells.lstm_data(store, cfg)
         params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells, mesh=mesh, progress=progress)
-        preds = lstm_cells.lstm_decode(store, eps, graphdef, params, ym, ys, lc.window_bins, lc.eval_batch, mesh)
+        preds = lstm_cells.lstm_decode(store, eps, cfg, graphdef, params, ym, ys, mesh)
     elif variant == "mlp":
         preds = mlp.fit_decode_group(store, cfg, cells, eps, mesh=mesh, progress=progress)
     elif variant in binned_cells.VARIANTS:
@@ -141,9 +140,10 @@ def plan_of(store, cell: Cell, cache: dict) -> tuple:
     if cell.variant in ("poyo", "mlp"):
         return trainers.poyo_plan(store, cell.config, cell)
     if cell.variant == "lstm":
-        if "lstm" not in cache:
-            cache["lstm"] = lstm_cells.lstm_data(store)
-        return lstm_cells.lstm_plan(cache["lstm"], cell.config, cell)
+        key = lstm_cells.data_key(cell.config)
+        if key not in cache:
+            cache[key] = lstm_cells.lstm_data(store, cell.config)
+        return lstm_cells.lstm_plan(cache[key], cell.config, cell)
     if cell.variant in binned_cells.VARIANTS:
         key = ("binned", cell.config.baseline_norm, cell.config.baseline_calib_bins)  # what binned_data reads
         if key not in cache:

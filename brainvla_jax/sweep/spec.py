@@ -45,6 +45,11 @@ from brainvla_jax.train import rundir
 #: baselines of :mod:`brainvla_jax.sweep.binned_cells` (named as ``brainvla baselines --which``), plus any name
 #: registered with a per-cell runner (:func:`brainvla_jax.sweep.run.register_runner`, e.g. torch stage B).
 VARIANTS = ("poyo", "lstm", "mlp", "ndt2", "spint", "ndt3", "nomad", "cyclegan")
+#: Trainers whose results changed after cells were cached: the revision enters such a cell's key, so a sweep
+#: recomputes the cells an older trainer cached instead of reusing them (other variants keep their ids).
+#: lstm 2: training and test sessions z-scored as ``baseline_norm`` says (before: each test session with its
+#: own whole-session statistics, non-causal).
+TRAINER_REVISIONS = {"lstm": 2}
 #: Axes that are not PipelineConfig fields.
 SPECIAL_AXES = ("variant", "fraction", "seed")
 #: How a fraction < 1 picks its training episodes (``Sweep.subset``).
@@ -168,6 +173,8 @@ class Sweep:
             variant, fraction, seed, cfg = self._resolve(axes)
             sub = seed if self.subset == "seeded" and fraction < 1 else None
             extra = {} if sub is None else {"subset_seed": sub}  # "first" cells keep their ids
+            if variant in TRAINER_REVISIONS:
+                extra["revision"] = TRAINER_REVISIONS[variant]
             key = rundir.fingerprint("sweep_cell", variant=variant, fraction=fraction, seed=seed, config=cfg,
                                      data=dict(data_id), sr=self.sr, **extra)
             out.append(Cell(axes=axes, variant=variant, fraction=fraction, seed=seed, config=cfg, key=key,
