@@ -143,6 +143,54 @@ def test_vmapped_lstm_equals_sequential_train_lstm(m2_store):
     assert min(np.abs(outs[i] - outs[j]).max() for i in range(4) for j in range(i)) > 1e-6
 
 
+def test_vmapped_lstm_early_stopping_honours_min_delta_like_train_lstm(m2_store, monkeypatch):
+    """With a min_delta no later epoch can beat, both the vmapped cells and ``train_lstm`` (the one training
+    loop) keep the first epoch's parameters and stop after ``patience`` evaluations."""
+    import dataclasses
+
+    from brainvla_jax.baselines import lstm
+
+    real = lstm_cells.lstm_config
+    monkeypatch.setattr(lstm_cells, "lstm_config",
+                        lambda cfg: dataclasses.replace(real(cfg), min_delta=1e6, patience=1, max_epochs=3))
+    cells = _sweep(m2_store.path, "lstm").cells({})[:2]
+    cfg = cells[0].config
+    d = lstm_cells.lstm_data(m2_store, cfg)
+    params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells)
+    counts = d.val[0][0]
+    for i, c in enumerate(cells):
+        ref = lstm_cells.lstm_fit_sequential(d, cfg, c.fraction, c.seed)
+        got = lstm.LSTMState(params=engine.unstack(params, i), y_mean=ym[i], y_scale=ys[i], graphdef=graphdef,
+                             cfg=ref.cfg)
+        np.testing.assert_allclose(lstm.predict_lstm(got, counts, d.norm), lstm.predict_lstm(ref, counts, d.norm),
+                                   rtol=1e-4, atol=1e-6)
+    # the control: with min_delta 0 the later epochs improve and are kept (so the check above can fail)
+    monkeypatch.setattr(lstm_cells, "lstm_config", lambda cfg: dataclasses.replace(real(cfg), max_epochs=3))
+    later, _, _, _ = lstm_cells.lstm_fit_group(d, cfg, cells)
+    assert max(float(np.abs(a - b).max()) for a, b in zip(jax_leaves(params), jax_leaves(later))) > 1e-5
+
+
+def jax_leaves(tree):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def test_early_stopping_rule_is_the_loops():
+    """``engine.EarlyStopping`` = ``train.run.improves``: NaN never improves, min_delta is a margin, patience
+    counts consecutive non-improving evaluations of active cells only."""
+    stop = engine.EarlyStopping(2, patience=2, min_delta=0.1)
+    active = np.array([True, True])
+    assert stop.update([1.0, 1.0], 0, active).tolist() == [True, True]
+    assert stop.update([0.95, float("nan")], 1, active).tolist() == [False, False]  # within min_delta; NaN
+    assert stop.update([0.85, 0.5], 2, np.array([True, False])).tolist() == [True, False]  # cell 1 inactive
+    assert stop.bad == [0, 1] and stop.best == [0.85, 1.0] and stop.best_step == [2, 0]
+    stop.update([0.8, 0.95], 3, active)
+    assert stop.stopped.tolist() == [False, True]
+    stop.update([0.8, 0.9], 4, active)
+    assert stop.stopped.tolist() == [True, True]
+
+
 def test_vmapped_decode_equals_predict_lstm(m2_store):
     """The sweep's K-at-once test decoding equals baselines.lstm.predict_lstm per cell."""
     from brainvla_jax.baselines import lstm

@@ -119,23 +119,25 @@ class CellProgram:
 
 
 class EarlyStopping:
-    """Per-cell best value / bad-evaluation count / stop flag with :func:`train.loop.fit`'s rules."""
+    """Per-cell best value / bad-evaluation count / stop flag with :func:`train.loop.fit`'s rules
+    (``train.run.improves``: not NaN and better than the best by more than ``min_delta``)."""
 
-    def __init__(self, k: int, patience: int | None, mode: str = "min"):
+    def __init__(self, k: int, patience: int | None, mode: str = "min", min_delta: float = 0.0):
         self.best = [None] * k
         self.best_step = [None] * k
         self.bad = [0] * k
         self.stopped = np.zeros(k, bool)
-        self.patience, self.mode = patience, mode
+        self.patience, self.mode, self.min_delta = patience, mode, min_delta
 
     def update(self, values: Sequence[float], step: int, active: np.ndarray) -> np.ndarray:
         """Record one evaluation of the active cells; returns the bool mask of cells that improved."""
+        from brainvla_jax.train.run import improves
+
         better = np.zeros(len(values), bool)
         for c, v in enumerate(values):
             if not active[c]:
                 continue
-            b = self.best[c]
-            if not math.isnan(v) and (b is None or (v < b if self.mode == "min" else v > b)):
+            if improves(float(v), self.best[c], self.mode, self.min_delta):
                 self.best[c], self.best_step[c], self.bad[c] = v, step, 0
                 better[c] = True
             else:

@@ -184,8 +184,7 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None, progress: bo
     n_chunks = -(-rva.size // E)
     va_rows = np.resize(rva, n_chunks * E).reshape(n_chunks, E)
     va_w = (np.arange(n_chunks * E) < rva.size).astype(np.float32).reshape(n_chunks, E)
-    best_val = [float("inf")] * Kp
-    bad = [0] * Kp
+    stop = engine.EarlyStopping(Kp, lc.patience, min_delta=lc.min_delta)
     active = np.array([True] * K + [False] * (Kp - K))
     bar = engine.progress_bar(lc.max_epochs, f"lstm x{K} cells", "epoch", progress)
     for epoch in range(lc.max_epochs):
@@ -200,17 +199,9 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None, progress: bo
             v = np.asarray(jax.device_get(prog.evaluate(state, {"Z": Zva_d, "rows": va_rows[i], "w": va_w[i]},
                                                         {"Y": Yva_n})))
             tot = tot + np.array([float(x) for x in v])
-        better = np.zeros(Kp, bool)
-        for c in range(Kp):
-            if not active[c]:
-                continue
-            vl = tot[c] / rva.size
-            if vl < best_val[c] - lc.min_delta:
-                best_val[c], bad[c], better[c] = vl, 0, True
-            else:
-                bad[c] += 1
+        better = stop.update(tot / rva.size, epoch, active)
         best = prog.select(better, state[0], best)
-        active = active & ~np.array([b >= lc.patience for b in bad])
+        active = active & ~stop.stopped
         bar.set_postfix(active=int(active[:K].sum()))
     bar.close()
     y_mean = np.stack(pad([s[0] for s in stats])).astype(np.float32)

@@ -273,12 +273,15 @@ def _parse(k, v):
     return float(v)
 
 
-def _improves(value: float, best: float | None, cfg: LoopConfig) -> bool:
+def improves(value: float, best: float | None, mode: str = "min", min_delta: float = 0.0) -> bool:
+    """The loop's rule for an evaluation that improves: not NaN, and the first one or better than ``best`` by
+    more than ``min_delta`` (``mode`` "min": lower is better; "max": higher). The sweep's per-cell early
+    stopping (``sweep.engine.EarlyStopping``) uses it too."""
     if math.isnan(value):
         return False
     if best is None:
         return True
-    return value < best - cfg.min_delta if cfg.mode == "min" else value > best + cfg.min_delta
+    return value < best - min_delta if mode == "min" else value > best + min_delta
 
 
 def _prune(ckpts: Checkpoints, keep: int | None, protect: set) -> None:
@@ -312,7 +315,7 @@ def _evaluate(eval_fn, state, done: int, cfg: LoopConfig, meta: dict, prefix: st
         raise ValueError(f"LoopConfig.monitor={cfg.monitor!r} is not a key of eval_fn's result "
                          f"{sorted(val)}; set monitor to one of them.")
     value, stop = val[cfg.monitor], False
-    improved = _improves(value, meta["best_value"], cfg)
+    improved = improves(value, meta["best_value"], cfg.mode, cfg.min_delta)
     if improved:
         meta.update(best_value=value, best_step=done, bad_evals=0)
     else:
