@@ -258,3 +258,41 @@ def test_stage_b_interrupted_run_resumes_its_early_stopping_and_logs(tmp_path, t
         keep = ("step", "loss") if name == "log.csv" else tuple(ra[0])
         assert [{k: r[k] for k in keep} for r in rb] == [{k: r[k] for k in keep} for r in ra], name
     assert [r["step"] for r in csv.DictReader(open(tmp_path / "b" / "eval.csv"))] == ["2", "4", "6", "8"]
+
+
+def test_stage_b_keeps_the_newest_checkpoints_and_the_best(tmp_path, tok):
+    """Stage B prunes to the newest ``keep_checkpoints`` (default 3) plus the best-evaluated checkpoint; the
+    best one (what ``final`` points at) loads, a resume continues from the newest, and None keeps them all."""
+    import os
+
+    from brainvla_jax.stages.policy import _link_final
+
+    table = {1: 3.0, 2: 1.0, 3: 2.0, 4: 2.5, 5: 2.2, 6: 2.1, 7: 2.4, 8: 2.3}  # best at step 2
+    cfg = StageBConfig(steps=6, batch_size=2, save_every=1, log_every=1, lr=1e-3, augment=False)
+    assert cfg.keep_checkpoints == 3
+
+    def run(d, c, resume=False):
+        seen = {}
+
+        def batches(s):
+            seen["step"] = s + 1
+            return fixed_batch(s)
+
+        m = build_policy(get_config("tiny-d2"), seed=5)
+        return train_stage_b(m, tok, batches, STATS, d, c, resume=resume, progress=False,
+                             eval_fn=lambda model: {"val_loss": table[seen["step"]]})
+
+    steps = lambda d: sorted(int(p.name.split("-")[1]) for p in d.glob("checkpoint-*"))
+    res = run(tmp_path / "a", cfg)
+    assert steps(tmp_path / "a") == [2, 4, 5, 6] and res["best_checkpoint"] == tmp_path / "a" / "checkpoint-000002"
+    final = tmp_path / "a" / "final"
+    _link_final(res["best_checkpoint"], final)
+    assert os.path.realpath(final) == str(res["best_checkpoint"].resolve())
+    assert load_policy(final).step == 2
+    res = run(tmp_path / "a", StageBConfig(**{**cfg.__dict__, "steps": 8}), resume=True)
+    assert [s for s, _ in res["history"]] == [7, 8]  # continued from checkpoint 6
+    assert steps(tmp_path / "a") == [2, 6, 7, 8] and final.resolve().is_dir() and load_policy(final).step == 2
+    run(tmp_path / "all", StageBConfig(**{**cfg.__dict__, "keep_checkpoints": None}))
+    assert steps(tmp_path / "all") == [1, 2, 3, 4, 5, 6]
+    with pytest.raises(ValueError, match="keep_checkpoints"):
+        StageBConfig(keep_checkpoints=0)

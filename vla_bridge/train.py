@@ -6,7 +6,8 @@ AdamW lr 5e-4 constant (torch defaults otherwise, as OFT), batch 8, L1 on normal
 autocast on CUDA, OFT's image augmentation (random 90 % crop + brightness/contrast/saturation/hue).
 Training runs through the one loop (:func:`brainvla_jax.train.run.run_loop`, which owns resume, logs, early
 stopping and which checkpoints exist) with a host-side step (the torch optimizer step) and the OFT checkpoint
-hooks :class:`OFTCheckpoints`: every ``save_every`` steps ``checkpoint-{step:06d}/`` in the OFT layout plus
+hooks :class:`OFTCheckpoints`: every ``save_every`` steps ``checkpoint-{step:06d}/`` (the newest
+``keep_checkpoints`` and the best-evaluated one are kept) in the OFT layout plus
 ``trainer_state.pt`` (optimizer, step, RNG), ``loop_state.json`` (early-stopping state) and ``checksums.json``
 (sha256 of every file + the run id), written under a temporary name and renamed; the output directory records
 the run fingerprint (``brainvla_jax.train.rundir``): another run's directory is refused, and ``resume=True``
@@ -76,11 +77,18 @@ class StageBConfig:
     # L1 model that cannot yet tell holding from moving to the conditional median 0 (R² 0); MSE's conditional
     # mean is informative from the start (docs/method.md, "L1 vs MSE")
     loss: Literal["l1", "mse"] = "l1"
+    # the newest checkpoints kept on disk (the best-evaluated one is kept besides; None: every checkpoint). A
+    # checkpoint of the paper's 7B policy is ~15 GB (merged root) and a tiny one ~20 MB: all of a 1,500-step tiny
+    # run were 533 MB
+    keep_checkpoints: int | None = 3
 
     def __post_init__(self):
         for k in ("steps", "batch_size", "save_every", "log_every"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"StageBConfig.{k} must be >= 1, got {getattr(self, k)!r}.")
+        if self.keep_checkpoints is not None and int(self.keep_checkpoints) < 1:
+            raise ValueError(f"StageBConfig.keep_checkpoints must be >= 1 or None (keep all), got "
+                             f"{self.keep_checkpoints!r}.")
         if self.full_backbone and not self.lora:
             raise ValueError("StageBConfig: full_backbone=True trains the backbone, lora=False freezes it; pick one "
                              "(full_backbone=True with the default lora=True means: no adapters, all weights train).")
@@ -244,7 +252,8 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
 
     out = Path(out_dir)
     base = None if base_dir is None else str(Path(base_dir).resolve())
-    fp = rundir.fingerprint("stage_b", stage_b={k: v for k, v in asdict(cfg).items() if k not in ("steps", "save_every", "log_every")},
+    fp = rundir.fingerprint("stage_b", stage_b={k: v for k, v in asdict(cfg).items()
+                                                if k not in ("steps", "save_every", "log_every", "keep_checkpoints")},
                             model=model.cfg, base_dir=base, stats=rundir.digest(stats), dataset_key=dataset_key,
                             inputs=dict(inputs or {}))
     run = rundir.prepare_run_dir(out, fp, resume=resume, force=force, budget={"steps": cfg.steps},
@@ -277,7 +286,7 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
 
     loop = LoopConfig(total_steps=cfg.steps, ckpt_every=cfg.save_every, eval_every=cfg.save_every if evaluate else 0,
                       eval_at_end=True, patience=patience if evaluate else None, log_path=str(out / "log.csv"),
-                      ckpt_dir=str(out), resume=run.resume, keep=None, log_every=cfg.log_every, monitor="val_loss",
+                      ckpt_dir=str(out), resume=run.resume, keep=cfg.keep_checkpoints, log_every=cfg.log_every, monitor="val_loss",
                       progress=progress, desc=f"stage B ({trainable_parameter_count(model) / 1e6:.2f}M trainable)")
     history: list = []
     model.train()
