@@ -133,16 +133,18 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None, progress: bo
 
     lc = lstm_config(cfg)
     W = lc.window_bins
-    prepared = [lstm._prepare(data.train_sessions(c.fraction, c.subset_seed), W, "train", data.norm) for c in cells]
+    # the z-scored counts and the targets do not depend on a cell's mask: one shared copy, and per cell only its
+    # sample rows
+    Ztr, Y, _ = lstm._prepare(data.train_sessions(1.0), W, "train", data.norm)
+    rows_of = [lstm._prepare(data.train_sessions(c.fraction, c.subset_seed), W, "train", data.norm)[2] for c in cells]
     Zva, Yva, rva = lstm._prepare(data.val, W, "val", data.norm)
-    Ztr = prepared[0][0]  # the z-scored counts do not depend on the mask: one shared array
     stats, params0 = [], []
-    for (Z, Y, r), c in zip(prepared, cells):
+    for r, c in zip(rows_of, cells):
         yv = Y[r]
         y_mean = yv.mean(0)
         y_scale = np.float32(max(math.sqrt(float(yv.var(0).mean())), 1e-8))
         stats.append((y_mean, y_scale, (Y - y_mean) / y_scale, (Yva - y_mean) / y_scale))
-        model = lstm.LSTMDecoder(Z.shape[1], Y.shape[1], lc.hidden, lc.layers, nnx.Rngs(c.seed))
+        model = lstm.LSTMDecoder(Ztr.shape[1], Y.shape[1], lc.hidden, lc.layers, nnx.Rngs(c.seed))
         graphdef, p = nnx.split(model)
         params0.append(p)
     tx = optax.chain(optax.clip_by_global_norm(lc.grad_clip), optax.adamw(lc.lr, weight_decay=lc.weight_decay))
@@ -178,8 +180,8 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None, progress: bo
         raise ValueError("lstm_fit_group: the cells' batch sizes / steps per epoch differ; group them by lstm_plan.")
     B, n_steps = plans.pop()
     # one generator per cell (padding cells get their own: a shared stateful order would skip cell 0's rows)
-    orders = [_Order(r, c.seed, B) for (_, _, r), c in zip(prepared, cells)]
-    orders += [_Order(prepared[0][2], cells[0].seed, B) for _ in range(Kp - K)]
+    orders = [_Order(r, c.seed, B) for r, c in zip(rows_of, cells)]
+    orders += [_Order(rows_of[0], cells[0].seed, B) for _ in range(Kp - K)]
     E = min(lc.eval_batch, rva.size)
     n_chunks = -(-rva.size // E)
     va_rows = np.resize(rva, n_chunks * E).reshape(n_chunks, E)
