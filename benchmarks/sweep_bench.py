@@ -12,6 +12,7 @@ steps (at most 50) and one validation evaluation; the sessions are prepared once
 
     python benchmarks/sweep_bench.py --ks 1,4,8 --steps 30 --json /tmp/sweep_bench.json
     python benchmarks/sweep_bench.py --variant ndt2 --ks 4 --steps 20
+    python benchmarks/sweep_bench.py --ks 16,64 --steps 10 --seq-cells 4   # sequential arm timed on 4 cells, scaled
 """
 
 from __future__ import annotations
@@ -86,7 +87,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--variant", default="poyo", choices=("poyo", "ndt2", "spint", "ndt3", "nomad"),
                     help="which trainer's cells (default: POYO)")
+    ap.add_argument("--seq-cells", type=int, default=None,
+                    help="time the sequential arm on at most this many of the K cells and scale its time to K "
+                         "(each sequential cell is the same program on other seeds; the row records both the "
+                         "measured cells and the scaled time). Default: all K")
     a = ap.parse_args(argv)
+    if a.seq_cells is not None and a.seq_cells < 1:
+        ap.error(f"--seq-cells must be >= 1, got {a.seq_cells}")
     import jax
 
     from brainvla_jax.config import get_pipeline
@@ -135,16 +142,22 @@ def main(argv=None) -> dict:
         steady = sorted(calls[1:]) or [float("nan")]
         split = dict(vmapped_first_step_s=round(calls[0], 3), vmapped_step_ms_median=round(1e3 * steady[len(steady) // 2], 2),
                      vmapped_steps_s=round(sum(calls[1:]), 3), vmapped_compiles=progs[0]._step._cache_size())
+        n_seq = K if a.seq_cells is None else min(K, a.seq_cells)
         t0 = time.perf_counter()
-        seq_fn(cells)
-        t_seq = time.perf_counter() - t0
+        seq_fn(cells[:n_seq])
+        t_seq_measured = time.perf_counter() - t0
+        t_seq = t_seq_measured * K / n_seq
+        if n_seq < K:
+            split.update(sequential_cells_measured=n_seq, sequential_measured_s=round(t_seq_measured, 2),
+                         sequential_scaled=True)
         row = dict(K=K, vmapped_s=round(t_vm, 2), sequential_s=round(t_seq, 2), speedup=round(t_seq / t_vm, 2),
                    vmapped_cell_steps_per_s=round(K * a.steps / t_vm, 2),
                    sequential_cell_steps_per_s=round(K * a.steps / t_seq, 2), **split)
         res["runs"].append(row)
         print(f"K={K:3d}  vmapped {t_vm:7.1f} s (first step {split['vmapped_first_step_s']:.1f} s, then "
               f"{split['vmapped_step_ms_median']:.1f} ms/step, {split['vmapped_compiles']} compile(s))  "
-              f"sequential {t_seq:7.1f} s  speed-up x{t_seq / t_vm:.2f}", flush=True)
+              f"sequential {t_seq:7.1f} s{'' if n_seq == K else f' (scaled from {n_seq} cells)'}  "
+              f"speed-up x{t_seq / t_vm:.2f}", flush=True)
     res["load_average_end"] = os.getloadavg()
     store.close()
     if a.json:
