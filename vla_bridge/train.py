@@ -77,9 +77,9 @@ class StageBConfig:
     # L1 model that cannot yet tell holding from moving to the conditional median 0 (R² 0); MSE's conditional
     # mean is informative from the start (docs/method.md, "L1 vs MSE")
     loss: Literal["l1", "mse"] = "l1"
-    # the newest checkpoints kept on disk (the best-evaluated one is kept besides; None: every checkpoint). A
-    # checkpoint of the paper's 7B policy is ~15 GB (merged root) and a tiny one ~20 MB: all of a 1,500-step tiny
-    # run were 533 MB
+    # the newest checkpoints kept on disk (the best-evaluated one is kept besides; None: every checkpoint). Each
+    # holds the trainables and the optimizer state, plus the whole model where no base directory is referenced
+    # (``checkpoint_root``): all of a 1,500-step tiny run's were 533 MB
     keep_checkpoints: int | None = 3
 
     def __post_init__(self):
