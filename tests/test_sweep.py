@@ -176,6 +176,26 @@ def jax_leaves(tree):
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
+def test_unstack_reads_one_shard_without_a_cross_device_program():
+    """``engine.unstack`` of a cell-sharded tree gives cell k's values on one device, copied from the shard that
+    holds it (indexing the whole sharded array instead compiles a multi-device program with collectives, which
+    aborted a 2-core suite run)."""
+    import jax
+    import jax.numpy as jnp
+
+    mesh = engine.cell_mesh()
+    assert mesh.devices.size == 8  # conftest's 8 virtual CPU devices
+    prog_cells = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("cells"))
+    tree = {"w": jax.device_put(jnp.arange(8 * 3.0).reshape(8, 3), prog_cells),
+            "b": jax.device_put(jnp.arange(16.0).reshape(16, 1), prog_cells), "n": np.arange(8)}
+    for k in (0, 5, 7):
+        cell = engine.unstack(tree, k)
+        np.testing.assert_array_equal(np.asarray(cell["w"]), np.arange(8 * 3.0).reshape(8, 3)[k])
+        np.testing.assert_array_equal(np.asarray(cell["b"]), np.arange(16.0).reshape(16, 1)[k])
+        assert cell["n"] == k
+        assert len(cell["w"].sharding.device_set) == 1 and len(cell["b"].sharding.device_set) == 1
+
+
 def test_early_stopping_rule_is_the_loops():
     """``engine.EarlyStopping`` = ``train.run.improves``: NaN never improves, min_delta is a margin, patience
     counts consecutive non-improving evaluations of active cells only."""

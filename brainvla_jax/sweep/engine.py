@@ -44,9 +44,25 @@ def stack(trees: Sequence[Any]) -> Any:
     return jax.tree.unflatten(treedef, [jnp.stack(xs) for xs in zip(*all_leaves)])
 
 
+def _cell_leaf(x, k: int):
+    if not isinstance(x, jax.Array) or len(x.sharding.device_set) == 1:
+        return x[k]
+    for shard in x.addressable_shards:
+        sl = shard.index[0] if shard.index else slice(None)
+        start = sl.start or 0
+        stop = x.shape[0] if sl.stop is None else sl.stop
+        if start <= k < stop:
+            return jax.device_put(np.asarray(shard.data)[k - start])
+    raise ValueError(f"cell {k} is on another process's devices; gather the cells first (sweep.run does).")
+
+
 def unstack(tree: Any, k: int) -> Any:
-    """Cell ``k`` of a stacked pytree."""
-    return jax.tree.map(lambda x: x[k], tree)
+    """Cell ``k`` of a stacked pytree, on the default device. A cell-sharded leaf is read from the one shard that
+    holds the cell (a host copy of that shard), never indexed as a whole: eager indexing of an array sharded over
+    the mesh compiles a program with cross-device collectives, and on XLA:CPU with many virtual devices on few
+    cores their rendezvous can stall until XLA aborts the process (what a suite run on 2 cores hit, twice, in
+    ``test_vmapped_poyo_equals_sequential_train_poyo``)."""
+    return jax.tree.map(lambda x: _cell_leaf(x, k), tree)
 
 
 def pad_cells(trees: list, n_devices: int) -> tuple[list, int]:
