@@ -167,10 +167,10 @@ def test_vmapped_lstm_early_stopping_honours_min_delta_like_train_lstm(m2_store,
     # the control: with min_delta 0 the later epochs improve and are kept (so the check above can fail)
     monkeypatch.setattr(lstm_cells, "lstm_config", lambda cfg: dataclasses.replace(real(cfg), max_epochs=3))
     later, _, _, _ = lstm_cells.lstm_fit_group(d, cfg, cells)
-    assert max(float(np.abs(a - b).max()) for a, b in zip(jax_leaves(params), jax_leaves(later))) > 1e-5
+    assert max(float(np.abs(a - b).max()) for a, b in zip(_leaves(params), _leaves(later))) > 1e-5
 
 
-def jax_leaves(tree):
+def _leaves(tree):
     import jax
 
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
