@@ -221,7 +221,7 @@ def test_vmapped_decode_equals_predict_lstm(m2_store):
     params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells)
     eps = trainers.test_episodes(m2_store, cfg)
     lc = lstm_cells.lstm_config(cfg)
-    preds = lstm_cells.lstm_decode(m2_store, eps, cfg, graphdef, params, ym, ys, engine.cell_mesh())
+    preds = lstm_cells.lstm_decode(m2_store, eps, cfg, d, graphdef, params, ym, ys, engine.cell_mesh())
     from brainvla_jax.stages import build
 
     assert cfg.baseline_norm == "train" and d.norm is not None
@@ -258,7 +258,7 @@ def test_sweep_lstm_cell_equals_the_baselines_stage_lstm_row(m2_store, norm, mon
     eps = trainers.test_episodes(m2_store, cfg)
     d = lstm_cells.lstm_data(m2_store, cfg)
     params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, [cell])
-    got = lstm_cells.lstm_decode(m2_store, eps, cfg, graphdef, params, ym, ys, engine.cell_mesh())[0]
+    got = lstm_cells.lstm_decode(m2_store, eps, cfg, d, graphdef, params, ym, ys, engine.cell_mesh())[0]
     arrays = {s: build.session_arrays(m2_store, s) for s in m2_store.sessions}
     tr = [arrays[s] for s in build.sessions_of(m2_store, "train")]
     va = [arrays[s] for s in build.sessions_of(m2_store, "val")]
@@ -269,7 +269,7 @@ def test_sweep_lstm_cell_equals_the_baselines_stage_lstm_row(m2_store, norm, mon
     if norm != "train":
         return  # calibration statistics are close to whole-session ones on the stationary synthetic sessions
     # the control: the same cell z-scored with each test session's own statistics decodes differently
-    own = lstm_cells.lstm_decode(m2_store, eps, dataclasses.replace(cfg, baseline_norm="session"), graphdef,
+    own = lstm_cells.lstm_decode(m2_store, eps, dataclasses.replace(cfg, baseline_norm="session"), d, graphdef,
                                  params, ym, ys, engine.cell_mesh())[0]
     assert max(np.abs(own[s] - got[s]).max() for s in got) > 1e-3
 

@@ -211,10 +211,11 @@ def lstm_fit_group(data: LSTMData, cfg, cells: Sequence, mesh=None, progress: bo
     return best, graphdef, y_mean, y_scale
 
 
-def lstm_decode(store, eps, cfg, graphdef, params, y_mean, y_scale, mesh) -> list[dict]:
+def lstm_decode(store, eps, cfg, data: LSTMData, graphdef, params, y_mean, y_scale, mesh) -> list[dict]:
     """``predict_lstm`` for K stacked parameter sets at once: per cell {session: float32 [T, D]}, each test
-    session z-scored as ``cfg.baseline_norm`` says (``stages.baselines.norm_stats``: by default the pooled
-    training-session statistics, so the prediction at bin t depends only on bins ≤ t)."""
+    session z-scored as ``cfg.baseline_norm`` says (``stages.baselines.norm_stats`` of ``data``'s training
+    sessions, the ones the cells trained on: by default their pooled statistics, so the prediction at bin t
+    depends only on bins ≤ t)."""
     from flax import nnx
 
     from brainvla_jax.stages import baselines, build
@@ -225,8 +226,7 @@ def lstm_decode(store, eps, cfg, graphdef, params, y_mean, y_scale, mesh) -> lis
     W, eval_batch = lc.window_bins, lc.eval_batch
     sessions = sorted({store.episode(int(k))["session"] for k in eps})
     counts = {s: np.asarray(build.session_arrays(store, s)["counts"], np.float64) for s in sessions}
-    train_counts = [build.session_arrays(store, s)["counts"] for s in build.sessions_of(store, "train")]
-    _, test_st = baselines.norm_stats(cfg, train_counts, counts)
+    _, test_st = baselines.norm_stats(cfg, [c for c, _, _ in data.train.values()], counts)  # data's sessions
     _, repl = _shardings(mesh)
     fwd = jax.jit(jax.vmap(lambda p, Z, rows: nnx.merge(graphdef, p)(lstm._windows(Z, rows, W)),
                            in_axes=(0, None, None)))

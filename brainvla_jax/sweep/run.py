@@ -108,7 +108,7 @@ def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None, progress: b
     elif variant == "lstm":
         d = lstm_cells.lstm_data(store, cfg)
         params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells, mesh=mesh, progress=progress)
-        preds = lstm_cells.lstm_decode(store, eps, cfg, graphdef, params, ym, ys, mesh)
+        preds = lstm_cells.lstm_decode(store, eps, cfg, d, graphdef, params, ym, ys, mesh)
     elif variant == "mlp":
         preds = mlp.fit_decode_group(store, cfg, cells, eps, mesh=mesh, progress=progress)
     elif variant in binned_cells.VARIANTS:
