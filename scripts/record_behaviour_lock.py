@@ -33,6 +33,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temporary one)")
     ap.add_argument("--check", action="store_true", help="compare against the lock file instead of writing it")
+    ap.add_argument("--session-norm", action="store_true",
+                    help="also re-record tests/data/behaviour_lock_session_norm.json (the baselines with "
+                         "baseline_norm='session'), e.g. after a change of the D1 scene that moves every D1 number")
     args = ap.parse_args()
     conftest = _load("conftest", ROOT / "tests" / "conftest.py")  # the test session's JAX setup too
     mod = _load("test_behaviour_lock", ROOT / "tests" / "test_behaviour_lock.py")
@@ -51,6 +54,17 @@ def main():
     mod.LOCK.write_text(json.dumps({"recorded_at_commit": commit, "script": "scripts/record_behaviour_lock.py",
                                     "numbers": numbers}, indent=1, sort_keys=True) + "\n")
     print(f"wrote {len(numbers)} numbers to {mod.LOCK}")
+    if args.session_norm:
+        import torch
+
+        torch.set_num_threads(1)  # as the test computes them
+        sess = mod.baseline_numbers(stores, work / "session_norm", {}, baseline_norm="session")
+        note = ("the baseline numbers with baseline_norm='session' (the old whole-test-session z-scoring; first "
+                "recorded before baseline_norm existed, from the code of that time), re-recorded by "
+                "scripts/record_behaviour_lock.py --session-norm; tests/test_behaviour_lock.py checks them")
+        mod.SESSION_LOCK.write_text(json.dumps({"note": note, "recorded_at_commit": commit, "numbers": sess},
+                                               indent=1, sort_keys=True) + "\n")
+        print(f"wrote {len(sess)} numbers to {mod.SESSION_LOCK}")
 
 
 if __name__ == "__main__":

@@ -28,7 +28,10 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 LOCK = Path(__file__).parent / "data" / "behaviour_lock.json"
 #: the baseline numbers of the lock as recorded before ``baseline_norm`` (whole-test-session z-scoring, issue 15)
 SESSION_LOCK = Path(__file__).parent / "data" / "behaviour_lock_session_norm.json"
-RTOL, ATOL = 1e-6, 1e-9
+#: float32 programs compiled by XLA:CPU for another CPU (the lock was recorded on one machine; CI on 2026-12-21
+#: ran on an AMD EPYC with AVX-512) reassociate reductions differently: POYO's numbers moved by up to 1.6e-6
+#: relative. A behaviour change (a branch lost, another batch or seed) moves them by 1e-3 or more.
+RTOL, ATOL = 1e-4, 1e-7
 #: columns / keys that are wall-clock measurements, not results of the method
 _TIMING = ("seconds", "samples_per_s", "train_seconds", "time", "elapsed")
 
