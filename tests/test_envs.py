@@ -2,6 +2,7 @@
 kinematics, clipping, attach/detach, step_chunk, pose-map fitting and item/target placement."""
 
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -370,6 +371,23 @@ def test_bad_inputs_raise_value_error():
 
 
 # ------------------------------------------------------------------ pose map and placement
+
+
+def test_d1_pose_map_targets_keep_the_hand_in_the_front_view():
+    """Every corner of the slides' target box (fit_pose_map's image of the recorded 1st..99th percentiles),
+    with the roll, pinch, scoop and thumb at both ends of theirs, keeps every hand geom inside the policy's 90 %
+    centre crop of the paper's front camera, with a margin. The old middle-90 % box failed this: the hand was
+    in view in 3 % of the training frames and the active item/target in none."""
+    tr = d1_hand.TARGET_RANGES
+    worst = 0.0
+    for corner in itertools.product(*tr[:3]):
+        for roll, grip, thumb in itertools.product(tr[3], tr[4], tr[6]):
+            q = np.concatenate([corner, [roll, grip, grip, thumb]])
+            worst = max(worst, d1_hand.hand_in_front_view(q))
+    assert worst <= 0.85, worst
+    # the measure can fail: the old box's corner, and a hand behind the camera
+    assert d1_hand.hand_in_front_view([0.495, 0.315, 0.315, 1.7, 0.5, 0.5, 0.0]) > 1.0
+    assert d1_hand.hand_in_front_view([0.55, 0.35, 0.0, 1.7, 0.5, 0.5, 0.0]) > 1.0
 
 
 def test_fit_pose_map():

@@ -142,3 +142,26 @@ def test_frames_mode_is_validated_and_in_the_run_fingerprint():
     a, b = (rundir.config_without(_cfg(m), "stage_c_steps") for m in ("rendered", "white"))
     assert a["frames"] == "rendered" and b["frames"] == "white"
     assert rundir.digest(rundir.fingerprint("stage_c", config=a)) != rundir.digest(rundir.fingerprint("stage_c", config=b))
+
+
+def test_d1_training_frames_show_the_hand_and_differ_between_samples(debug_stores):
+    """D1's rendered frames carry state: the hand (every geom) lies inside the policy's centre crop in at least
+    95 % of the training samples' states, and frames of different states differ. With the old pose map (the
+    slides' middle 90 %) the hand was in view in 3 % of the samples and the frames were nearly identical."""
+    from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.data.samples import StoreSampler
+    from brainvla_jax.envs import d1_hand
+    from brainvla_jax.stages import policy as policy_stage
+
+    store = EpisodeStore(debug_stores["h1"])
+    try:
+        sampler = StoreSampler(store, "train", 8, seed=0)
+        rows = np.linspace(0, len(sampler) - 1, 64).astype(int)
+        qpos = sampler.arrays(rows, ("qpos",))["qpos"]
+        inside = np.mean([d1_hand.hand_in_front_view(q) < 1.0 for q in qpos])
+        assert inside >= 0.95, inside
+        images = np.asarray(policy_stage.stage_b_batches(store, 16, cfg=get_pipeline("debug"), crop=True)(0)["images"])
+    finally:
+        store.close()
+    changed = (np.abs(images.astype(int) - images[:1]).max(-1) > 10).sum(axis=(1, 2))  # pixels unlike frame 0
+    assert np.median(changed[1:]) >= 50, changed

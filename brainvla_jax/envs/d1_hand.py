@@ -31,6 +31,12 @@ Ours (the paper is silent; all documented here):
   * Velocity actuators on all 7 joints (kv = 30, ctrlrange [-8, 8]; light hand, density 100) for
     the ``actuated`` mode.
 
+  * Pose map (``fit_pose_map``): the recorded 1st..99th percentiles of each dimension go onto
+    ``TARGET_RANGES``; for the slides that is the box in which the whole hand stays inside the front
+    camera's observation crop (``hand_in_front_view``), not the slide ranges themselves, so that the frames
+    show the hand, the item and the target (until 2026-12-21 they were out of view in 97-100 % of frames;
+    docs/method.md "D1 frames carried no state").
+
 Env (pure, one world; see ``base``): pose [7] = (tx, ty, tz, rx, g1 pinch, g2 scoop, g3 thumb) in RECORDED
 units, the unclipped running sum of the actions from the recorded initial pose. Joint targets =
 clip(scale * pose + offset, lo, hi) with the fitted ``PoseMap`` (``fit_pose_map``). The active item (mocap)
@@ -74,14 +80,21 @@ SOURCE_Y, TARGET_Y = 0.055, -0.055  # board-local y of sources / targets
 LIFT = 0.001  # objects float 1 mm above the plate: no coplanar faces
 GRASP_DIST = 0.065
 CLOSURE_THRESHOLD = 0.6
-# (ours) Joint sub-ranges that fit_pose_map maps the recorded 1st..99th percentiles onto: the middle
-# 90 % of each joint range, except the thumb, whose +-pi hinge would swing the thumb through the palm:
-# it gets +-1 rad.
+# (ours) Joint sub-ranges that fit_pose_map maps the recorded 1st..99th percentiles onto.
+# Slides: the box in front of the paper's ``front`` camera in which every hand geom projects inside the
+# observation's 90 % centre crop at any roll, closure and thumb angle (``hand_in_front_view``: at most
+# 0.85 of the way to the crop's edge; tests/test_envs.py).
+# The camera sees about +-0.27 m around the hand root; the old middle 90 % of the slide ranges (+-0.495,
+# +-0.315, +-0.315 m) put the hand in view in 3 % of the training frames and the active item and target
+# (placed where the hand grasps and releases) in none, so D1's frames carried no state at all
+# (docs/method.md "D1 frames carried no state"). The box lies between the root and the board (x toward -0.47, the board's
+# side; y toward the camera's left). Roll, pinch and scoop: the middle 90 % of the joint range; the
+# thumb, whose +-pi hinge would swing it through the palm: +-1 rad.
 TARGET_RANGES = np.array(
     [
-        [-0.495, 0.495],
-        [-0.315, 0.315],
-        [-0.315, 0.315],
+        [-0.47, -0.07],
+        [-0.26, 0.06],
+        [-0.16, 0.16],
         [0.4895, 3.0005],
         [0.055, 1.045],
         [0.055, 1.045],
@@ -233,6 +246,35 @@ def board_locations() -> tuple[np.ndarray, np.ndarray]:
     """
     src, tgt = _board_locations_np()
     return src.copy(), tgt.copy()
+
+
+def hand_in_front_view(qpos, crop_area: float = 0.9, camera: str = "front") -> float:
+    """How far out in the observation the hand reaches at joint position ``qpos`` [7]: the largest
+    |image coordinate| of any hand geom centre (or the ``hand_ref`` site) in ``camera``'s view, in units
+    of the half-width of the ``crop_area`` centre crop (< 1: inside the frame the policy sees; inf:
+    behind the camera). MuJoCo kinematics on the CPU, for tests and scene checks."""
+    m = mj_model()
+    d = mujoco.MjData(m)
+    d.qpos[:7] = np.asarray(qpos, np.float64)
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_camlight(m, d)
+    cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand")
+    below = {hand}
+    for b in range(m.nbody):  # the hand's subtree
+        if m.body_parentid[b] in below:
+            below.add(b)
+    pts = [d.geom_xpos[g] for g in range(m.ngeom) if m.geom_bodyid[g] in below]
+    pts.append(d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "hand_ref")])
+    rot, pos = d.cam_xmat[cam].reshape(3, 3), d.cam_xpos[cam]
+    half = np.tan(np.deg2rad(m.cam_fovy[cam]) / 2) * np.sqrt(crop_area)
+    worst = 0.0
+    for p in pts:
+        x, y, z = rot.T @ (p - pos)  # camera frame: x right, y up, looking along -z
+        if z >= 0:
+            return float("inf")
+        worst = max(worst, abs(x / -z) / half, abs(y / -z) / half)
+    return worst
 
 
 def default_pose_map() -> base.PoseMap:
