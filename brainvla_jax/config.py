@@ -13,7 +13,7 @@ from typing import Mapping, TypeVar
 T = TypeVar("T")
 
 #: Preset names shared by the pipeline (DESIGN.md, "Presets").
-PIPELINE_PRESETS = ("debug", "debug-d2", "tiny-d1", "tiny-d2", "paper-d1", "paper-d2")
+PIPELINE_PRESETS = ("debug", "debug-d2", "tiny-d1", "tiny-d2", "small-d1", "small-d2", "paper-d1", "paper-d2")
 
 
 def did_you_mean(name: str, choices) -> str:
@@ -178,11 +178,18 @@ _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=15
                        max_test_episodes=24, render_size=128, obs_size=112,
                        baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100,
                        binned_baseline_epochs=30)
+# (ours) "small": the tiny architecture, data and every other budget, with the stage-B data and steps the tiny
+# oracle needed (docs/method.md, "The small preset"): every training sample is rendered once into the pool
+# (stage_b_pool >= the training set; the tiny stores hold 11k / 13k) instead of a 4,096-sample subset the
+# policy over-fits, and up to 5,000 steps under the same validation early stopping (patience 8). Stage C draws
+# its frames from the same larger pool. Longer than the 15-min quickstart; `brainvla quickstart --preset small`.
+_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=5000, stage_b_pool=1 << 16)
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 
 PIPELINES: dict[str, PipelineConfig] = {
-    c.name: c for c in (_DEBUG, _for_d2(_DEBUG), _TINY, _for_d2(_TINY), _PAPER, _for_d2(_PAPER))
+    c.name: c for c in (_DEBUG, _for_d2(_DEBUG), _TINY, _for_d2(_TINY), _SMALL, _for_d2(_SMALL), _PAPER,
+                        _for_d2(_PAPER))
 }
 
 

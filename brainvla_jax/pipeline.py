@@ -24,7 +24,8 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     plus the Table 1 baselines (default Wiener filter, LSTM, POYO; ``baselines="all"`` adds CycleGAN+WF,
     NDT2-style, NoMAD-inspired, SPINT, NDT3-style) on the same test sessions.
 
-    preset "tiny" runs the pipeline presets tiny-d1 / tiny-d2 on the simulator's tiny tree; "debug" is the
+    preset "tiny" runs the pipeline presets tiny-d1 / tiny-d2 on the simulator's tiny tree ("small": small-d1 /
+    small-d2, the same tree with stage B's larger pool and budget, docs/method.md); "debug" is the
     seconds-scale version the tests run. Writes ``table1.md/.csv`` (Table 1 with the oracle row, and the
     instruction retrieval under it in the Markdown), ``report.json`` (rows, retrieval, timings) and per-stage
     folders.
@@ -33,8 +34,8 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     from brainvla_jax.config import get_pipeline
     from brainvla_jax.data import synthetic
 
-    if preset not in ("tiny", "debug"):
-        raise ValueError(f"quickstart preset must be 'tiny' or 'debug', got {preset!r} (paper-scale runs use "
+    if preset not in ("tiny", "small", "debug"):
+        raise ValueError(f"quickstart preset must be 'tiny', 'small' or 'debug', got {preset!r} (paper-scale runs use "
                          "the individual commands with --preset paper-d1/paper-d2 and real data)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -49,7 +50,8 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     t0 = time.time()
     data = out / "data"
     if not (data / "brainvla_synthetic.json").exists():
-        synthetic.write_synthetic(data, preset=preset, datasets=tuple(datasets), seed=seed, progress=progress)
+        synth = get_pipeline(FAMILIES[preset][datasets[0]]).synth  # "small" runs on the tiny tree
+        synthetic.write_synthetic(data, preset=synth, datasets=tuple(datasets), seed=seed, progress=progress)
     tick("synth", t0)
     rows, retrieval = [], {}
     for ds in datasets:

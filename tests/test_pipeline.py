@@ -82,3 +82,45 @@ def test_oracle_and_brain_rollout_reports(debug_stores, policy_dir, tmp_path):
         assert r["n"] == 512 and r["n_instructions"] == 17 and 0.0 <= r["top1"] <= r["top5"] <= 1.0
     md = pipeline.retrieval_markdown({"m2": retrieval})
     assert f"| D2 | {retrieval['test']['top1']:.2f} | {retrieval['test']['top5']:.2f} |" in md
+
+
+def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(debug_stores, tmp_path, monkeypatch):
+    """``small-d1/-d2`` differ from ``tiny-d1/-d2`` only in stage B's pool (every training sample: the tiny
+    stores hold 11,192 / 13,381) and step budget; ``quickstart --preset small`` writes the *tiny* synthetic
+    tree and trains the small presets on it."""
+    from brainvla_jax.data import synthetic
+    from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.data.samples import StoreSampler
+    from brainvla_jax.stages import build
+
+    for ds in ("d1", "d2"):
+        tiny, small = get_pipeline(f"tiny-{ds}"), get_pipeline(f"small-{ds}")
+        differ = {f.name for f in dataclasses.fields(tiny) if getattr(tiny, f.name) != getattr(small, f.name)}
+        assert differ == {"name", "stage_b_steps", "stage_b_pool"}, differ
+        assert small.stage_b_pool >= 4 * 13_381 and small.stage_b_steps > tiny.stage_b_steps
+    with EpisodeStore(debug_stores["m2"]) as s:  # the pool is capped at the training set: every sample once
+        n = len(StoreSampler(s, "train", 8, seed=0))
+        batch = policy_stage.stage_b_batches(s, 4, cfg=dataclasses.replace(get_pipeline("small-d2"),
+                                                                           render_size=32, obs_size=28))
+    assert n < get_pipeline("small-d2").stage_b_pool and batch(0)["images"].shape == (4, 28, 28, 3)
+
+    seen = {}
+
+    class _Stop(Exception):
+        pass
+
+    def fake_synth(root, preset, **kw):
+        seen["synth"] = preset
+        root.mkdir(parents=True, exist_ok=True)
+        (root / "brainvla_synthetic.json").write_text("{}")
+
+    def fake_build(data, ds, store, **kw):
+        raise _Stop
+
+    monkeypatch.setattr(synthetic, "write_synthetic", fake_synth)
+    monkeypatch.setattr(build, "build_store", fake_build)
+    with pytest.raises(_Stop):
+        pipeline.quickstart(tmp_path / "q", preset="small", datasets=["m2"], progress=False)
+    assert seen["synth"] == "tiny"
+    with pytest.raises(ValueError, match="'tiny', 'small' or 'debug'"):
+        pipeline.quickstart(tmp_path / "q2", preset="smal", progress=False)

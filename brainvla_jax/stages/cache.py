@@ -40,6 +40,7 @@ from brainvla_jax.stages import build, encoder, policy, rollout
 FAMILIES: dict[str, dict[str, str]] = {
     "debug": {"h1": "debug", "m2": "debug-d2"},
     "tiny": {"h1": "tiny-d1", "m2": "tiny-d2"},
+    "small": {"h1": "small-d1", "m2": "small-d2"},
     "paper": {"h1": "paper-d1", "m2": "paper-d2"},
 }
 STAMP = "experiments_stamp.json"
