@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+
+import numpy as np
 import re
 from typing import Literal
 
@@ -124,4 +126,39 @@ def store_env(store, cfg=None, **kw):
         kw.setdefault("render_size", cfg.render_size)
         kw.setdefault("obs_size", cfg.obs_size)
         kw.setdefault("frames", cfg.frames)
-    return envs.make_env(get_dataset(store.dataset).scene, pose_map=store.pose_map, **kw)
+    scene = get_dataset(store.dataset).scene
+    if scene == "d1":
+        _check_d1_workspace(store)
+    return envs.make_env(scene, pose_map=store.pose_map, **kw)
+
+
+_CHECKED_D1: set = set()
+
+
+def _check_d1_workspace(store) -> None:
+    """Warn (once per store) when a D1 store's training states put the hand outside the front camera's view:
+    a store built before 2026-12-21, whose pose map spread the slides over their middle 90 % (the frames then
+    show no hand, item or target; ``envs.d1_hand.TARGET_RANGES``). Rebuilding the store fixes it."""
+    import warnings
+
+    from brainvla_jax.envs import d1_hand
+
+    key = getattr(store, "content_id", None) or id(store)
+    if key in _CHECKED_D1:
+        return
+    _CHECKED_D1.add(key)
+    try:
+        rows = store.training_rows("train")
+        if len(rows) == 0:
+            return
+        slides = store.column("bins", "qpos")[np.sort(rows)][:, :3]
+    except (KeyError, AttributeError, ValueError):  # a minimal or foreign store: nothing to check
+        return
+    lo, hi = np.percentile(slides, 1, 0), np.percentile(slides, 99, 0)
+    box = d1_hand.TARGET_RANGES[:3]
+    if np.any(lo < box[:, 0] - 0.02) or np.any(hi > box[:, 1] + 0.02):
+        warnings.warn(f"D1 store {getattr(store, 'path', '')}: its training states put the hand outside the front "
+                      "camera's view (slides' 1st-99th percentiles "
+                      f"{np.round(lo.astype(float), 2).tolist()} .. {np.round(hi.astype(float), 2).tolist()} m, outside the front-view box "
+                      f"{box.tolist()}); it was built with the pose map before 2026-12-21, whose frames show no "
+                      "hand, item or target. Rebuild it with `brainvla build`.", stacklevel=3)

@@ -165,3 +165,32 @@ def test_d1_training_frames_show_the_hand_and_differ_between_samples(debug_store
         store.close()
     changed = (np.abs(images.astype(int) - images[:1]).max(-1) > 10).sum(axis=(1, 2))  # pixels unlike frame 0
     assert np.median(changed[1:]) >= 50, changed
+
+
+def test_a_d1_store_built_with_the_old_pose_map_warns_when_its_env_is_made(debug_stores, tmp_path, monkeypatch):
+    """Stores built before the front-view box (their frames show no hand) are reused silently by --out caches;
+    ``datasets.store_env`` warns about them, once per store, and not about a store built today."""
+    import warnings
+
+    import numpy as np
+
+    from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.envs import d1_hand
+    from brainvla_jax.stages import build
+
+    monkeypatch.setattr(datasets, "_CHECKED_D1", set())  # this session may have made the debug store's env
+    old = d1_hand.TARGET_RANGES.copy()
+    old[:3] = [[-0.495, 0.495], [-0.315, 0.315], [-0.315, 0.315]]  # the slides' middle 90 %
+    with monkeypatch.context() as m:
+        m.setattr(d1_hand, "TARGET_RANGES", old)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            build.build_store(debug_stores["data"], "h1", tmp_path / "old.h5", progress=False)
+    for path, n_warn in ((tmp_path / "old.h5", 1), (debug_stores["h1"], 0)):
+        with EpisodeStore(path) as s, warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            datasets.store_env(s)
+            datasets.store_env(s)
+        hits = [x for x in w if "outside the front camera's view" in str(x.message)]
+        assert len(hits) == n_warn, (path, [str(x.message) for x in w])
+    assert np.all(d1_hand.TARGET_RANGES[:3] != old[:3])
