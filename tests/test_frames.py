@@ -175,14 +175,14 @@ def test_a_d1_store_built_with_the_old_pose_map_warns_when_its_env_is_made(debug
     import numpy as np
 
     from brainvla_jax.data.episodes import EpisodeStore
-    from brainvla_jax.envs import d1_hand
+    from brainvla_jax.envs import d1_hand, d1_pose_map
     from brainvla_jax.stages import build
 
     monkeypatch.setattr(datasets, "_CHECKED_D1", set())  # this session may have made the debug store's env
     old = d1_hand.TARGET_RANGES.copy()
     old[:3] = [[-0.495, 0.495], [-0.315, 0.315], [-0.315, 0.315]]  # the slides' middle 90 %
     with monkeypatch.context() as m:
-        m.setattr(d1_hand, "TARGET_RANGES", old)
+        m.setattr(d1_pose_map, "TARGET_RANGES", old)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             build.build_store(debug_stores["data"], "h1", tmp_path / "old.h5", progress=False)

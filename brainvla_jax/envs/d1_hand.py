@@ -31,11 +31,8 @@ Ours (the paper is silent; all documented here):
   * Velocity actuators on all 7 joints (kv = 30, ctrlrange [-8, 8]; light hand, density 100) for
     the ``actuated`` mode.
 
-  * Pose map (``fit_pose_map``): the recorded 1st..99th percentiles of each dimension go onto
-    ``TARGET_RANGES``; for the slides that is the box in which the whole hand stays inside the front
-    camera's observation crop (``hand_in_front_view``), not the slide ranges themselves, so that the frames
-    show the hand, the item and the target (until 2026-12-21 they were out of view in 97-100 % of frames;
-    docs/method.md "D1 frames carried no state").
+  * Pose map (``fit_pose_map``): recorded 1st..99th percentiles onto ``TARGET_RANGES``; for the slides, the box
+    the front camera sees (see there; docs/method.md "D1 frames carried no state").
 
 Env (pure, one world; see ``base``): pose [7] = (tx, ty, tz, rx, g1 pinch, g2 scoop, g3 thumb) in RECORDED
 units, the unclipped running sum of the actions from the recorded initial pose. Joint targets =
@@ -60,6 +57,8 @@ import numpy as np
 from mujoco import mjx
 
 from brainvla_jax.envs import base
+from brainvla_jax.envs.camera_view import subtree_in_view
+from brainvla_jax.envs.d1_pose_map import TARGET_RANGES, default_pose_map, fit_pose_map  # noqa: F401
 
 DIM_NAMES = ("tx", "ty", "tz", "rx", "g1", "g2", "g3")
 JOINT_NAMES = ("tx", "ty", "tz", "roll", "pinch", "scoop", "thumb")
@@ -80,29 +79,6 @@ SOURCE_Y, TARGET_Y = 0.055, -0.055  # board-local y of sources / targets
 LIFT = 0.001  # objects float 1 mm above the plate: no coplanar faces
 GRASP_DIST = 0.065
 CLOSURE_THRESHOLD = 0.6
-# (ours) Joint sub-ranges that fit_pose_map maps the recorded 1st..99th percentiles onto.
-# Slides: the box in front of the paper's ``front`` camera in which every hand geom projects inside the
-# observation's 90 % centre crop at any roll, closure and thumb angle (``hand_in_front_view``: at most
-# 0.85 of the way to the crop's edge; tests/test_envs.py).
-# The camera sees about +-0.27 m around the hand root; the old middle 90 % of the slide ranges (+-0.495,
-# +-0.315, +-0.315 m) put the hand in view in 3 % of the training frames and the active item and target
-# (placed where the hand grasps and releases) in none, so D1's frames carried no state at all
-# (docs/method.md "D1 frames carried no state"). The box lies between the root and the board (x toward -0.47, the board's
-# side; y toward the camera's left). Roll, pinch and scoop: the middle 90 % of the joint range; the
-# thumb, whose +-pi hinge would swing it through the palm: +-1 rad.
-TARGET_RANGES = np.array(
-    [
-        [-0.47, -0.07],
-        [-0.26, 0.06],
-        [-0.16, 0.16],
-        [0.4895, 3.0005],
-        [0.055, 1.045],
-        [0.055, 1.045],
-        [-1.0, 1.0],
-    ],
-    np.float64,
-)
-
 _RGBA = {
     "floor": "0.36 0.38 0.42 1",
     "wall_back": "0.78 0.78 0.74 1",
@@ -249,77 +225,9 @@ def board_locations() -> tuple[np.ndarray, np.ndarray]:
 
 
 def hand_in_front_view(qpos, crop_area: float = 0.9, camera: str = "front") -> float:
-    """How far out in the observation the hand reaches at joint position ``qpos`` [7]: the largest
-    |image coordinate| of any hand geom centre (or the ``hand_ref`` site) in ``camera``'s view, in units
-    of the half-width of the ``crop_area`` centre crop (< 1: inside the frame the policy sees; inf:
-    behind the camera). MuJoCo kinematics on the CPU, for tests and scene checks."""
-    m = mj_model()
-    d = mujoco.MjData(m)
-    d.qpos[:7] = np.asarray(qpos, np.float64)
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_camlight(m, d)
-    cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-    hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand")
-    below = {hand}
-    for b in range(m.nbody):  # the hand's subtree
-        if m.body_parentid[b] in below:
-            below.add(b)
-    pts = [d.geom_xpos[g] for g in range(m.ngeom) if m.geom_bodyid[g] in below]
-    pts.append(d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "hand_ref")])
-    rot, pos = d.cam_xmat[cam].reshape(3, 3), d.cam_xpos[cam]
-    half = np.tan(np.deg2rad(m.cam_fovy[cam]) / 2) * np.sqrt(crop_area)
-    worst = 0.0
-    for p in pts:
-        x, y, z = rot.T @ (p - pos)  # camera frame: x right, y up, looking along -z
-        if z >= 0:
-            return float("inf")
-        worst = max(worst, abs(x / -z) / half, abs(y / -z) / half)
-    return worst
-
-
-def default_pose_map() -> base.PoseMap:
-    """Recorded pose 0 -> the centre of each joint's target sub-range, unit scale (before fitting)."""
-    return base.PoseMap(
-        scale=jnp.ones(7, jnp.float32), offset=jnp.asarray(TARGET_RANGES.mean(1).astype(np.float32))
-    )
-
-
-def fit_pose_map(positions, lo_pct: float = 1.0, hi_pct: float = 99.0) -> base.PoseMap:
-    """Fit the per-dimension affine map from recorded pose units to joint coordinates (ours).
-
-    Each recorded dim's [lo_pct, hi_pct] percentile interval (over training sessions) is mapped onto
-    ``TARGET_RANGES`` (the middle 90 % of the joint range; thumb +-1 rad). Roll keeps radians
-    (scale 1) when the recorded interval fits the target sub-range: unchanged when already inside it,
-    otherwise shifted to the sub-range centre. A constant dim maps its median to the sub-range
-    centre with scale 1.
-
-    Args:
-      positions: float [n, 7] recorded poses (tx, ty, tz, rx, g1, g2, g3); NaN rows are ignored.
-    Returns:
-      PoseMap(scale [7], offset [7]) with joint = scale * pose + offset (then clipped).
-    """
-    x = np.asarray(positions, np.float64)
-    if x.ndim != 2 or x.shape[1] != 7:
-        raise ValueError(f"expected positions [n, 7] (tx, ty, tz, rx, g1, g2, g3), got shape {x.shape}")
-    x = x[np.all(np.isfinite(x), 1)]
-    if x.shape[0] < 2:
-        raise ValueError(f"expected at least 2 finite pose rows to fit the pose map, got {x.shape[0]}")
-    p_lo, p_hi = np.percentile(x, lo_pct, 0), np.percentile(x, hi_pct, 0)
-    med = np.median(x, 0)
-    t_lo, t_hi = TARGET_RANGES[:, 0], TARGET_RANGES[:, 1]
-    centre = (t_lo + t_hi) / 2
-    scale, offset = np.ones(7), np.zeros(7)
-    for i in range(7):
-        span = p_hi[i] - p_lo[i]
-        if span < 1e-6:
-            scale[i], offset[i] = 1.0, centre[i] - med[i]
-        elif i == 3 and span <= t_hi[i] - t_lo[i]:
-            inside = p_lo[i] >= t_lo[i] and p_hi[i] <= t_hi[i]
-            scale[i], offset[i] = 1.0, 0.0 if inside else centre[i] - (p_lo[i] + p_hi[i]) / 2
-        else:
-            scale[i] = (t_hi[i] - t_lo[i]) / span
-            offset[i] = t_lo[i] - scale[i] * p_lo[i]
-    return base.PoseMap(scale=jnp.asarray(scale, jnp.float32), offset=jnp.asarray(offset, jnp.float32))
+    """How far out the hand reaches at joint position ``qpos`` [7], in half-widths of the observation crop (< 1:
+    in view); ``envs.camera_view.subtree_in_view`` of the hand and ``hand_ref``."""
+    return subtree_in_view(mj_model(), qpos, "hand", camera, crop_area, sites=("hand_ref",))
 
 
 @struct.dataclass(kw_only=True)
