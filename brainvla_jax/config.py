@@ -179,7 +179,7 @@ _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=15
                        baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100,
                        binned_baseline_epochs=30)
 # (ours) "small": the tiny architecture, data and every other budget, with the stage-B data and steps the tiny
-# oracle needed (docs/method.md, "The small preset"): every training sample is rendered once into the pool
+# oracle needed (docs/method.md, "Every training sample, rendered once"): every training sample is rendered once into the pool
 # (stage_b_pool >= the training set; the tiny stores hold 11k / 13k) instead of a 4,096-sample subset the
 # policy over-fits, and up to 5,000 steps under the same validation early stopping (patience 8). Stage C draws
 # its frames from the same larger pool. Longer than the 15-min quickstart; `brainvla quickstart --preset small`.

@@ -18,10 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-
-import numpy as np
 import re
 from typing import Literal
+
+import numpy as np
 
 D1_TASKS: tuple[str, ...] = ("Reach", "Orient", "Shape", "Grasp", "Carry", "Orient2", "Release")
 
