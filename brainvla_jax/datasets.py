@@ -138,10 +138,10 @@ _CHECKED_D1: set = set()
 def _check_d1_workspace(store) -> None:
     """Warn (once per store) when a D1 store's training states put the hand outside the front camera's view:
     a store built before 2026-12-21, whose pose map spread the slides over their middle 90 % (the frames then
-    show no hand, item or target; ``envs.d1_hand.TARGET_RANGES``). Rebuilding the store fixes it."""
+    show no hand, item or target; ``envs.d1_pose_map.slides_out_of_view``). Rebuilding the store fixes it."""
     import warnings
 
-    from brainvla_jax.envs import d1_hand
+    from brainvla_jax.envs import d1_pose_map
 
     key = getattr(store, "content_id", None) or id(store)
     if key in _CHECKED_D1:
@@ -154,11 +154,8 @@ def _check_d1_workspace(store) -> None:
         slides = store.column("bins", "qpos")[np.sort(rows)][:, :3]
     except (KeyError, AttributeError, ValueError):  # a minimal or foreign store: nothing to check
         return
-    lo, hi = np.percentile(slides, 1, 0), np.percentile(slides, 99, 0)
-    box = d1_hand.TARGET_RANGES[:3]
-    if np.any(lo < box[:, 0] - 0.02) or np.any(hi > box[:, 1] + 0.02):
-        warnings.warn(f"D1 store {getattr(store, 'path', '')}: its training states put the hand outside the front "
-                      "camera's view (slides' 1st-99th percentiles "
-                      f"{np.round(lo.astype(float), 2).tolist()} .. {np.round(hi.astype(float), 2).tolist()} m, outside the front-view box "
-                      f"{box.tolist()}); it was built with the pose map before 2026-12-21, whose frames show no "
-                      "hand, item or target. Rebuild it with `brainvla build`.", stacklevel=3)
+    problem = d1_pose_map.slides_out_of_view(slides)
+    if problem:
+        warnings.warn(f"D1 store {getattr(store, 'path', '')}: {problem}; it was built with the pose map before "
+                      "2026-12-21, whose frames show no hand, item or target. Rebuild it with `brainvla build`.",
+                      stacklevel=3)

@@ -172,8 +172,6 @@ def test_a_d1_store_built_with_the_old_pose_map_warns_when_its_env_is_made(debug
     ``datasets.store_env`` warns about them, once per store, and not about a store built today."""
     import warnings
 
-    import numpy as np
-
     from brainvla_jax.data.episodes import EpisodeStore
     from brainvla_jax.envs import d1_hand, d1_pose_map
     from brainvla_jax.stages import build

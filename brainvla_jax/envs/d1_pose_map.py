@@ -70,3 +70,15 @@ def fit_pose_map(positions, lo_pct: float = 1.0, hi_pct: float = 99.0) -> base.P
             scale[i] = (t_hi[i] - t_lo[i]) / span
             offset[i] = t_lo[i] - scale[i] * p_lo[i]
     return base.PoseMap(scale=jnp.asarray(scale, jnp.float32), offset=jnp.asarray(offset, jnp.float32))
+
+
+def slides_out_of_view(slides, margin: float = 0.02) -> str | None:
+    """Why states with these slide joints [n, 3] (metres) leave the front camera's view — their 1st..99th
+    percentiles reach more than ``margin`` past the slides' ``TARGET_RANGES`` box — or None when they stay in it."""
+    lo, hi = np.percentile(slides, 1, 0), np.percentile(slides, 99, 0)
+    box = TARGET_RANGES[:3]
+    if np.any(lo < box[:, 0] - margin) or np.any(hi > box[:, 1] + margin):
+        return (f"its training states put the hand outside the front camera's view (slides' 1st-99th percentiles "
+                f"{np.round(lo.astype(float), 2).tolist()} .. {np.round(hi.astype(float), 2).tolist()} m, outside "
+                f"the front-view box {box.tolist()})")
+    return None
