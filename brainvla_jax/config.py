@@ -79,6 +79,10 @@ class PipelineConfig:
     # 8 frames inside every torch step cost 2-9 s/step against 0.1 s/step for the step itself
     stage_b_pool: int = 0
     stage_b_patience: int | None = None
+    # (ours) weight of stage B's vision probe (vla_bridge.train.StageBConfig.vision_probe): a linear read-out of
+    # the patch tokens regresses the scene state beside the action loss, so that a random tiny ViT learns
+    # spatial features (without it the tiny policies ignored their frames); 0 = the paper (pretrained vision)
+    stage_b_vision_probe: float = 0.0
     stage_c_steps: int = 1000
     stage_c_batch: int = 32
     stage_c_lr: float = 1e-4
@@ -172,7 +176,7 @@ _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2,
 # (ours): stage B trains the whole tiny backbone with validation early stopping; POYO gets a step budget.
 _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
                        stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
-                       stage_b_loss="mse", stage_b_pool=4096,
+                       stage_b_loss="mse", stage_b_pool=4096, stage_b_vision_probe=1.0,
                        stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
                        ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                        max_test_episodes=24, render_size=128, obs_size=112,
@@ -182,8 +186,10 @@ _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=15
 # oracle needed (docs/method.md, "Every training sample, rendered once"): every training sample is rendered once into the pool
 # (stage_b_pool >= the training set; the tiny stores hold 11k / 13k) instead of a 4,096-sample subset the
 # policy over-fits, and up to 5,000 steps under the same validation early stopping (patience 8). Stage C draws
-# its frames from the same larger pool. Longer than the 15-min quickstart; `brainvla quickstart --preset small`.
-_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=5000, stage_b_pool=1 << 16)
+# its frames from the same larger pool and stops after 8 evaluations without improvement instead of 4 (its
+# 4-batch monitor is noisy: patience 4 stopped the small D2 encoder one evaluation before its loss fell).
+# Longer than the 15-min quickstart; `brainvla quickstart --preset small`.
+_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=5000, stage_b_pool=1 << 16, stage_c_patience=8)
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 

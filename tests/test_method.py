@@ -186,7 +186,8 @@ def test_poyo_beats_a_constant_predictor_on_held_out_sessions(debug_stores, tmp_
 
 def test_tiny_recipe_pipeline_path_at_debug_size(debug_stores, tmp_path):
     """The tiny presets' recipe end to end at debug size: frame pool, whole backbone, MSE, stage-B validation with
-    early stopping (final = best checkpoint), stage C on the pool with the policy's objective, retrieval."""
+    early stopping (final = best checkpoint), the vision probe on the pool's scene state, stage C on the pool with
+    the policy's objective, retrieval."""
     import json
     from pathlib import Path
 
@@ -195,14 +196,15 @@ def test_tiny_recipe_pipeline_path_at_debug_size(debug_stores, tmp_path):
     from brainvla_jax.stages import policy as policy_stage
 
     cfg = dataclasses.replace(get_pipeline("debug-d2"), stage_b_backbone="full", stage_b_loss="mse", stage_b_pool=16,
-                              stage_b_eval_batches=1, stage_b_patience=1, ckpt_every=1)
+                              stage_b_eval_batches=1, stage_b_patience=1, ckpt_every=1, stage_b_vision_probe=1.0)
     res = policy_stage.train_policy(cfg, debug_stores["m2"], tmp_path / "policy", steps=3, progress=False)
     rows = (tmp_path / "policy" / "eval.csv").read_text().splitlines()
-    assert rows[0].startswith("step,train_loss,train_l1,train_mse,train_r2,val_l1")
+    assert rows[0].startswith("step,train_loss,train_probe_mse,train_l1,train_mse,train_r2,val_l1")
     assert 2 <= len(rows) - 1 <= 3 and res["best_step"] is not None
     assert Path(tmp_path / "policy" / "final").resolve().name == f"checkpoint-{res['best_step']:06d}"
     meta = json.loads((tmp_path / "policy" / "final" / "brainvla_policy.json").read_text())
     assert meta["stage_b"]["loss"] == "mse" and meta["stage_b"]["full_backbone"] and not meta["lora"]
+    assert meta["stage_b"]["vision_probe"] == 1.0
     from brainvla_jax.data.episodes import EpisodeStore
 
     with EpisodeStore(debug_stores["m2"]) as st:

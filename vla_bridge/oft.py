@@ -212,12 +212,14 @@ class OFTPolicyModel(nn.Module):
         return emb
 
     def forward(self, pixels: torch.Tensor, prompt: PromptBatch, proprio_norm: torch.Tensor | None = None,
-                slot_embeddings: torch.Tensor | None = None) -> torch.Tensor:
+                slot_embeddings: torch.Tensor | None = None, return_vision: bool = False):
+        """Normalised action chunk [B, chunk, A]; ``return_vision=True``: (chunk, the projected patch tokens
+        [B, n_patches·n_images, D] the decoder saw), for stage B's vision probe (ours, tiny presets)."""
         cfg = self.cfg
         bb = self.backbone
         emb = self.embed_prompt(prompt, slot_embeddings)
         b = emb.shape[0]
-        vis = bb.patch_embeddings(pixels.to(emb.dtype)).to(emb.dtype)  # backbone dtype = embedding dtype
+        vis = patches = bb.patch_embeddings(pixels.to(emb.dtype)).to(emb.dtype)  # backbone dtype = embedding dtype
         if vis.shape[0] != b:
             raise ValueError(f"images: got {vis.shape[0]} observations for {b} prompts.")
         if cfg.use_proprio:
@@ -236,7 +238,8 @@ class OFTPolicyModel(nn.Module):
         hidden = bb.decoder_hidden(seq, mask)
         idx = n_vis + prompt.prompt_len[:, None] + torch.arange(cfg.n_action_tokens, device=hidden.device)[None]
         act_hidden = torch.gather(hidden, 1, idx[..., None].expand(-1, -1, hidden.shape[2]))
-        return self.action_head(act_hidden.to(self.action_head.model.fc1.weight.dtype))
+        actions = self.action_head(act_hidden.to(self.action_head.model.fc1.weight.dtype))
+        return (actions, patches) if return_vision else actions
 
     # language targets for the alignment loss --------------------------------------------------------------------
     def language_embedding(self, tok: PromptTokenizer, instruction: str) -> torch.Tensor:

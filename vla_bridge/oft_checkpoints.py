@@ -113,6 +113,8 @@ class OFTCheckpoints:
                   "rng_torch": torch.get_rng_state()}
             if dev.type == "cuda":
                 st["rng_cuda"] = torch.cuda.get_rng_state(dev)
+            if getattr(tr, "probe", None) is not None:
+                st["vision_probe"] = {k: v.detach().cpu() for k, v in tr.probe.state_dict().items()}
             torch.save(st, tmp / TRAINER_STATE)
             (tmp / LOOP_STATE).write_text(json.dumps(meta, indent=1))
             (tmp / CHECKSUMS).write_text(json.dumps({"run_id": self.run_id, "files": _file_hashes(tmp)}, indent=1))
@@ -141,6 +143,11 @@ class OFTCheckpoints:
         st = torch.load(ck / TRAINER_STATE, map_location="cpu", weights_only=True)
         if not _finite_trainables(model):
             raise Rejected("non-finite weights")
+        probe = getattr(tr, "probe", None)
+        if probe is not None:
+            if "vision_probe" not in st:
+                raise Rejected("no vision probe in trainer_state.pt (saved by a run without one)")
+            probe.load_state_dict(st["vision_probe"])
         tr.opt.load_state_dict(st["optimizer"])
         tr.gen.set_state(st["rng_aug"])
         torch.set_rng_state(st["rng_torch"])

@@ -19,6 +19,7 @@ Batches come from ``batch_fn(step) -> dict``:
     proprio       float [B, P] raw  (or ``proprio_norm`` already normalised)
     actions       float [B, chunk, A] raw  (or ``actions_norm``)
     instructions  list[str] of length B
+    state         float [B, S] z-scored scene state (only with ``StageBConfig.vision_probe`` > 0; ours, tiny presets)
 
 Stage C: :func:`stage_c_step` — JAX encoder forward under ``jax.vjp`` → Z [B, 38, D] → DLPack → frozen policy,
 L1 loss, backward to dL/dZ → DLPack → JAX pullback (+ λ_align × alignment gradient, through the same vjp) →
@@ -81,6 +82,12 @@ class StageBConfig:
     # holds the trainables and the optimizer state, plus the whole model where no base directory is referenced
     # (``checkpoint_root``): all of a 1,500-step tiny run's were 533 MB
     keep_checkpoints: int | None = 3
+    # (ours, tiny presets) weight of the vision probe's loss: a linear read-out of the projected patch tokens
+    # regresses the batch's scene state (``batch["state"]``, z-scored: item/target positions and joints) beside
+    # the action loss. A random tiny ViT trained by the action loss alone learns to ignore the frames (shuffling
+    # them changed no prediction; docs/method.md, "The tiny policy ignored its frames"); the paper's pretrained
+    # SigLIP/DINOv2 features carry this spatial information. 0 = the paper's recipe (no probe).
+    vision_probe: float = 0.0
 
     def __post_init__(self):
         for k in ("steps", "batch_size", "save_every", "log_every"):
@@ -96,6 +103,8 @@ class StageBConfig:
             raise ValueError(f"StageBConfig.loss must be 'l1' or 'mse', got {self.loss!r}.")
         if self.image_crop not in ("random", "none"):
             raise ValueError(f"StageBConfig.image_crop must be 'random' or 'none', got {self.image_crop!r}.")
+        if not (math.isfinite(self.vision_probe) and self.vision_probe >= 0):
+            raise ValueError(f"StageBConfig.vision_probe must be a finite weight >= 0, got {self.vision_probe!r}.")
 
 
 def prepare_for_stage_b(model: OFTPolicyModel, *, lora: bool = True, full_backbone: bool = False) -> OFTPolicyModel:
@@ -148,36 +157,65 @@ def _batch_tensors(batch: Mapping, act_norm: BoundsQ99, prop_norm: BoundsQ99 | N
     return images, pn, an, list(batch["instructions"])
 
 
+class VisionProbe(torch.nn.Module):
+    """(ours, tiny presets) Linear read-out of the scene state [B, S] from the projected patch tokens [B, N, D]
+    (flattened: a linear map can use where each patch is). Trained beside stage B and discarded afterwards: it is
+    not part of the policy, only of the trainer's state (``trainer_state.pt``)."""
+
+    def __init__(self, n_tokens: int, width: int, state_dim: int):
+        super().__init__()
+        self.linear = torch.nn.Linear(n_tokens * width, state_dim)
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        return self.linear(patches.float().flatten(1))
+
+
 def stage_b_loss(model: OFTPolicyModel, tokenizer: PromptTokenizer, images: torch.Tensor,
                  proprio_norm: torch.Tensor | None, actions_norm: torch.Tensor, instructions, *,
                  crop: str = "random", augment: bool = True, generator=None, autocast: bool = True,
-                 loss: str = "l1") -> torch.Tensor:
+                 loss: str = "l1", probe: VisionProbe | None = None, state: torch.Tensor | None = None,
+                 probe_weight: float = 0.0, parts: dict | None = None) -> torch.Tensor:
     """L1 (or, tiny presets, MSE; ours) loss of one stage-B batch (language-conditioned), differentiable w.r.t.
-    the trainable parameters."""
+    the trainable parameters; plus ``probe_weight`` × the vision probe's MSE on ``state`` when a probe is given.
+    ``parts`` (a dict) receives the two terms as floats ("action", "probe")."""
     dev = images.device
     px = preprocess_images(images, model.cfg.image_size, crop=crop if augment else "none", augment=augment,
                            generator=generator)
     prompt = stage_b_batch(tokenizer, instructions, model.cfg).to(dev)
     on = autocast and dev.type == "cuda"
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=on) if on else torch.autocast("cpu", enabled=False):
-        pred = model(px, prompt, proprio_norm, None)
-    if loss == "mse":
-        return F.mse_loss(pred.float(), actions_norm)
-    return F.l1_loss(pred.float(), actions_norm)
+        pred = model(px, prompt, proprio_norm, None, return_vision=probe is not None)
+    if probe is not None:
+        pred, patches = pred
+    act = F.mse_loss(pred.float(), actions_norm) if loss == "mse" else F.l1_loss(pred.float(), actions_norm)
+    if parts is not None:
+        parts["action"] = float(act.detach())
+    if probe is None:
+        return act
+    if state is None or state.shape != (pred.shape[0], probe.linear.out_features):
+        got = None if state is None else tuple(state.shape)
+        raise ValueError(f"vision probe: expected batch state [B={pred.shape[0]}, {probe.linear.out_features}], got {got}.")
+    aux = F.mse_loss(probe(patches), state.float())
+    if parts is not None:
+        parts["probe"] = float(aux.detach())
+    return act + probe_weight * aux
 
 
 class _Trainer:
     """The mutable torch state stage B's step carries through the loop: model, optimizer, augmentation RNG and
     the last step's loss."""
 
-    def __init__(self, model: OFTPolicyModel, cfg: StageBConfig):
-        self.model, self.cfg = model, cfg
+    def __init__(self, model: OFTPolicyModel, cfg: StageBConfig, probe: VisionProbe | None = None):
+        self.model, self.cfg, self.probe = model, cfg, probe
         self.new_optimizer()
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.loss = float("nan")
+        self.probe_loss = float("nan")
 
     def new_optimizer(self):
         params = [p for _, p in self.model.named_parameters() if p.requires_grad]
+        if self.probe is not None:
+            params += list(self.probe.parameters())
         self.opt = torch.optim.AdamW(params, lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
 
     def restore_backbone_(self, ck: Path):
@@ -198,19 +236,43 @@ def _stage_b_step(tokenizer, act_norm, prop_norm, history: list):
         cfg, model = tr.cfg, tr.model
         dev = next(model.parameters()).device
         images, pn, an, instr = _batch_tensors(batch, act_norm, prop_norm, dev, model.cfg)
+        state = None
+        if tr.probe is not None:
+            if "state" not in batch:
+                raise ValueError("StageBConfig.vision_probe > 0 needs batch['state'] (float [B, S], z-scored scene "
+                                 "state) from batch_fn; brainvla_jax.stages.policy.stage_b_batches(with_state=True).")
+            state = to_torch(batch["state"], device=dev, dtype=torch.float32)
+        parts: dict = {}
         loss = stage_b_loss(model, tokenizer, images, pn, an, instr, crop=cfg.image_crop, augment=cfg.augment,
-                            generator=tr.gen, autocast=cfg.bf16, loss=cfg.loss)
+                            generator=tr.gen, autocast=cfg.bf16, loss=cfg.loss, probe=tr.probe, state=state,
+                            probe_weight=cfg.vision_probe, parts=parts)
         if not math.isfinite(loss.item()):
             raise FloatingPointError(f"stage B loss is {loss.item()} at step {s}; check the batch (NaN in "
                                      "actions/proprio?) or lower the learning rate.")
         tr.opt.zero_grad(set_to_none=True)
         loss.backward()
         tr.opt.step()
-        tr.loss = float(loss.item())
+        tr.loss = parts["action"]  # the logged loss stays the action loss, with or without a probe
+        tr.probe_loss = parts.get("probe", float("nan"))
         history.append((s + 1, tr.loss))
         return tr, {"loss": tr.loss, "batch": images.shape[0]}
 
     return step
+
+
+def _vision_probe(model: OFTPolicyModel, cfg: StageBConfig, batch_fn) -> VisionProbe | None:
+    """The probe for ``cfg.vision_probe > 0`` (its width from the first batch's ``state``), else None."""
+    if not cfg.vision_probe:
+        return None
+    first = batch_fn(0)
+    if "state" not in first or getattr(first["state"], "ndim", 0) != 2:
+        raise ValueError("StageBConfig.vision_probe > 0 needs batch['state'] (float [B, S], z-scored scene state) "
+                         "from batch_fn; brainvla_jax.stages.policy.stage_b_batches(with_state=True) gives it.")
+    mc = model.cfg
+    with torch.random.fork_rng(devices=[]):  # its initial weights follow cfg.seed, not the caller's RNG state
+        torch.manual_seed(cfg.seed + 1)
+        probe = VisionProbe(mc.n_patches * mc.n_images, mc.hidden_size, int(first["state"].shape[1]))
+    return probe.to(next(model.parameters()).device)
 
 
 def _log_row(cfg: StageBConfig):
@@ -266,7 +328,7 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
     full_stats = stats if "action" not in stats else {cfg.dataset_name: dict(stats)}
     act_norm = BoundsQ99(entry["action"], "action")
     prop_norm = BoundsQ99(entry["proprio"], "proprio") if model.cfg.use_proprio else None
-    tr = _Trainer(model, cfg)
+    tr = _Trainer(model, cfg, _vision_probe(model, cfg, batch_fn))
     torch.manual_seed(cfg.seed)
     root = cfg.checkpoint_root
     if root == "auto":
@@ -282,7 +344,8 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
             t.model.train()
             if "val_loss" not in m:
                 raise ValueError(f"eval_fn must return a dict with 'val_loss'; got keys {sorted(m)}.")
-            return {"train_loss": t.loss, **{k: float(v) for k, v in m.items()}}
+            probe = {} if t.probe is None else {"train_probe_mse": t.probe_loss}
+            return {"train_loss": t.loss, **probe, **{k: float(v) for k, v in m.items()}}
 
     loop = LoopConfig(total_steps=cfg.steps, ckpt_every=cfg.save_every, eval_every=cfg.save_every if evaluate else 0,
                       eval_at_end=True, patience=patience if evaluate else None, log_path=str(out / "log.csv"),

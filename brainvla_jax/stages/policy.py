@@ -19,11 +19,33 @@ def _vla_config(cfg, store: EpisodeStore):
     return get_config(cfg.vla, action_dim=A, proprio_dim=A, image_size=cfg.obs_size)
 
 
+def scene_state(arrays: dict, norm: tuple | None = None) -> np.ndarray:
+    """(ours) float32 [n, S] scene state of samples for stage B's vision probe: the mocap positions (D1: active
+    item and target; D2: the two target markers; metres) then the joints, z-scored with ``norm`` = (mean, std)."""
+    x = np.concatenate([np.asarray(arrays["mocap_pos"]).reshape(len(arrays["qpos"]), -1),
+                        np.asarray(arrays["qpos"])], 1).astype(np.float32)
+    return x if norm is None else ((x - norm[0]) / norm[1]).astype(np.float32)
+
+
+def scene_state_norm(store: EpisodeStore, n: int = 4096) -> tuple:
+    """(mean, std) of :func:`scene_state` over up to ``n`` training samples (a fixed draw); a constant
+    coordinate gets std 1 (it then reads 0)."""
+    from brainvla_jax.data.samples import StoreSampler
+
+    sampler = StoreSampler(store, "train", 1)
+    idx = np.sort(np.random.default_rng(2024).choice(len(sampler), min(n, len(sampler)), replace=False))
+    x = scene_state(sampler.arrays(idx, ("qpos", "mocap_pos")))
+    sd = x.std(0)
+    return x.mean(0), np.where(sd > 1e-6, sd, 1.0).astype(np.float32)
+
+
 def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fraction: float = 1.0, cfg=None,
-                    split: str = "train", crop: bool = False, fraction_seed: int | None = None):
+                    split: str = "train", crop: bool = False, fraction_seed: int | None = None,
+                    with_state: bool = False):
     """``batch_fn(step)`` for stage B: full GT frames (stage B crops them at random; ``crop=True``: the
     evaluation's centre crop), raw proprio, raw action chunks and the segment/trial instruction strings.
-    ``fraction``/``fraction_seed``: the training episodes kept (``data.samples.keep_episodes``)."""
+    ``fraction``/``fraction_seed``: the training episodes kept (``data.samples.keep_episodes``).
+    ``with_state``: also ``state``, the z-scored :func:`scene_state` the vision probe regresses."""
     from brainvla_jax.data import instructions as instr
     from brainvla_jax.data.samples import StoreSampler
     from brainvla_jax.envs.sim import FrameRenderer
@@ -33,6 +55,7 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
     strings = instr.instructions(store.dataset)
 
     names = ("pose", "chunk", "instruction_id", "qpos", "mocap_pos")
+    norm = scene_state_norm(store) if with_state else None
     pool_n = 0 if cfg is None else int(getattr(cfg, "stage_b_pool", 0) or 0)
     if pool_n > 0:
         # (ours) a fixed pool of pre-rendered samples (rendered 64 at a time), batches drawn from it per step
@@ -41,19 +64,23 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
         imgs = [np.asarray(frames(pool["qpos"][i:i + 64], pool["mocap_pos"][i:i + 64]))
                 for i in range(0, len(idx), 64)]
         pool["images"] = np.concatenate(imgs)
+        if norm is not None:
+            pool["state"] = scene_state(pool, norm)
 
         def batch_fn(step: int) -> dict:
             k = np.random.default_rng([seed, int(step)]).integers(0, len(pool["images"]), batch_size)
-            return dict(images=pool["images"][k], proprio=pool["pose"][k].astype(np.float32),
-                        actions=pool["chunk"][k].astype(np.float32),
-                        instructions=[strings[i] for i in pool["instruction_id"][k]])
+            out = dict(images=pool["images"][k], proprio=pool["pose"][k].astype(np.float32),
+                       actions=pool["chunk"][k].astype(np.float32),
+                       instructions=[strings[i] for i in pool["instruction_id"][k]])
+            return out if norm is None else {**out, "state": pool["state"][k]}
 
         return batch_fn
 
     def batch_fn(step: int) -> dict:
         b = sampler.batch(step, with_tokens=False, names=names)
-        return dict(images=frames(b["qpos"], b["mocap_pos"]), proprio=b["pose"].astype(np.float32),
-                    actions=b["chunk"].astype(np.float32), instructions=[strings[i] for i in b["instruction_id"]])
+        out = dict(images=frames(b["qpos"], b["mocap_pos"]), proprio=b["pose"].astype(np.float32),
+                   actions=b["chunk"].astype(np.float32), instructions=[strings[i] for i in b["instruction_id"]])
+        return out if norm is None else {**out, "state": scene_state(b, norm)}
 
     return batch_fn
 
@@ -73,7 +100,7 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
     model, tok = stages.initial_policy(_vla_config(cfg, store), base, dev)
     scfg = StageBConfig(steps=n_steps, batch_size=cfg.stage_b_batch, lr=cfg.stage_b_lr,
                         lora=lora, full_backbone=lora and cfg.stage_b_backbone == "full", loss=cfg.stage_b_loss,
-                        save_every=min(cfg.ckpt_every, n_steps),
+                        save_every=min(cfg.ckpt_every, n_steps), vision_probe=cfg.stage_b_vision_probe,
                         bf16=dev.type == "cuda", dataset_name=f"brainvla_{store.dataset}")
     eval_fn = None
     if cfg.stage_b_eval_batches:
@@ -92,7 +119,8 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
             eval_fn = stages.stage_b_eval_fn(tok, store.stats, evb)
     inputs = dict(preset=rundir.config_without(cfg, "stage_b_steps"), data=rundir.store_identity(store),
                   fraction=fraction, **({} if fraction_seed is None else {"fraction_seed": fraction_seed}))
-    batches = stage_b_batches(store, scfg.batch_size, fraction=fraction, cfg=cfg, fraction_seed=fraction_seed)
+    batches = stage_b_batches(store, scfg.batch_size, fraction=fraction, cfg=cfg, fraction_seed=fraction_seed,
+                              with_state=scfg.vision_probe > 0)
     res = train_stage_b(model, tok, batches, store.stats, out, scfg,
                         resume=resume, base_dir=base, progress=progress, eval_fn=eval_fn,
                         patience=cfg.stage_b_patience, inputs=inputs, force=force)
