@@ -173,11 +173,13 @@ _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2,
                         rollout_batch=8, max_test_episodes=4, render_size=128, obs_size=112,
                         baseline_steps_per_epoch=20)
 # 2-CPU-core budgets (quickstart ≤ 15 min for D1 + D2), chosen from the learning curves of docs/method.md
-# (ours): stage B trains the whole tiny backbone with validation early stopping; POYO gets a step budget.
+# (ours): stage B trains the whole tiny backbone with validation early stopping and the vision probe; POYO gets a
+# step budget; stage C stops after 8 evaluations without improvement (its 4-batch monitor is noisy: patience 4
+# stopped the D2 encoder before its loss fell, in two runs; docs/method.md, session 8).
 _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
                        stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
                        stage_b_loss="mse", stage_b_pool=4096, stage_b_vision_probe=1.0,
-                       stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=4,
+                       stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=8,
                        ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                        max_test_episodes=24, render_size=128, obs_size=112,
                        baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100,
@@ -186,10 +188,8 @@ _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=15
 # oracle needed (docs/method.md, "Every training sample, rendered once"): every training sample is rendered once into the pool
 # (stage_b_pool >= the training set; the tiny stores hold 11k / 13k) instead of a 4,096-sample subset the
 # policy over-fits, and up to 5,000 steps under the same validation early stopping (patience 8). Stage C draws
-# its frames from the same larger pool and stops after 8 evaluations without improvement instead of 4 (its
-# 4-batch monitor is noisy: patience 4 stopped the small D2 encoder one evaluation before its loss fell).
-# Longer than the 15-min quickstart; `brainvla quickstart --preset small`.
-_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=5000, stage_b_pool=1 << 16, stage_c_patience=8)
+# its frames from the same larger pool. Longer than the 15-min quickstart; `brainvla quickstart --preset small`.
+_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=5000, stage_b_pool=1 << 16)
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 
