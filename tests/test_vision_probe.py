@@ -164,4 +164,5 @@ def test_presets_use_the_probe_only_at_tiny_scale():
 
     for ds in ("d1", "d2"):
         assert get_pipeline(f"paper-{ds}").stage_b_vision_probe == 0.0
-        assert get_pipeline(f"tiny-{ds}").stage_b_vision_probe > 0 and get_pipeline(f"small-{ds}").stage_b_vision_probe > 0
+        assert get_pipeline(f"tiny-{ds}").stage_b_vision_probe > 0
+        assert get_pipeline(f"small-{ds}").stage_b_vision_probe > 0

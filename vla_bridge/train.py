@@ -85,7 +85,7 @@ class StageBConfig:
     # (ours, tiny presets) weight of the vision probe's loss: a linear read-out of the projected patch tokens
     # regresses the batch's scene state (``batch["state"]``, z-scored: item/target positions and joints) beside
     # the action loss. A random tiny ViT trained by the action loss alone learns to ignore the frames (shuffling
-    # them changed no prediction; docs/method.md, "The tiny policy ignored its frames"); the paper's pretrained
+    # them changed no prediction; docs/method.md, "the tiny policies ignored their frames"); the paper's pretrained
     # SigLIP/DINOv2 features carry this spatial information. 0 = the paper's recipe (no probe).
     vision_probe: float = 0.0
 
@@ -194,7 +194,8 @@ def stage_b_loss(model: OFTPolicyModel, tokenizer: PromptTokenizer, images: torc
         return act
     if state is None or state.shape != (pred.shape[0], probe.linear.out_features):
         got = None if state is None else tuple(state.shape)
-        raise ValueError(f"vision probe: expected batch state [B={pred.shape[0]}, {probe.linear.out_features}], got {got}.")
+        raise ValueError(f"vision probe: expected batch state [B={pred.shape[0]}, {probe.linear.out_features}], "
+                         f"got {got}.")
     aux = F.mse_loss(probe(patches), state.float())
     if parts is not None:
         parts["probe"] = float(aux.detach())
