@@ -91,17 +91,33 @@ def test_buckets_min_len_and_errors():
     assert tb.mask.sum(1).tolist() == [6, 6]
 
 
-def test_vectorised_speed_sanity():
-    """1000 windows of a 176-unit, ~20 Hz session must tokenize in well under a second (no Python loops)."""
-    import time
+def test_tokenize_windows_has_no_per_window_python_loop():
+    """1000 windows of a 176-unit, ~20 Hz session are tokenized without a Python loop over the windows: the number
+    of Python and C function calls does not grow with the number of windows (counted with ``sys.setprofile``;
+    a per-window loop makes ≥ 1000 more). The speed itself is measured in benchmarks/windows_bench.py."""
+    import sys
 
     t, u = _session(n_units=176, rate=20, dur=120, ms=True)
-    te = np.linspace(1.0, 120.0, 1000)
-    t0 = time.perf_counter()
-    tb = tokenize_windows(t, u, 176, te)
-    dt = time.perf_counter() - t0
+
+    def calls(n_windows: int) -> tuple[int, object]:
+        te = np.linspace(1.0, 120.0, n_windows)
+        count = [0]
+
+        def prof(frame, event, arg):
+            if event in ("call", "c_call"):
+                count[0] += 1
+
+        sys.setprofile(prof)
+        try:
+            tb = tokenize_windows(t, u, 176, te)
+        finally:
+            sys.setprofile(None)
+        return count[0], tb
+
+    few, _ = calls(10)
+    many, tb = calls(1000)
     assert tb.unit.shape == (1000, 4096)
-    assert dt < 5.0, dt
+    assert many < few + 200, (few, many)
 
 
 def _jax_tokens(t, u, n_units, te, max_spikes, n_spikes=None):
