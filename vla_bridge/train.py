@@ -237,12 +237,7 @@ def _stage_b_step(tokenizer, act_norm, prop_norm, history: list):
         cfg, model = tr.cfg, tr.model
         dev = next(model.parameters()).device
         images, pn, an, instr = _batch_tensors(batch, act_norm, prop_norm, dev, model.cfg)
-        state = None
-        if tr.probe is not None:
-            if "state" not in batch:
-                raise ValueError("StageBConfig.vision_probe > 0 needs batch['state'] (float [B, S], z-scored scene "
-                                 "state) from batch_fn; brainvla_jax.stages.policy.stage_b_batches(with_state=True).")
-            state = to_torch(batch["state"], device=dev, dtype=torch.float32)
+        state = None if tr.probe is None else to_torch(_batch_state(batch), device=dev, dtype=torch.float32)
         parts: dict = {}
         loss = stage_b_loss(model, tokenizer, images, pn, an, instr, crop=cfg.image_crop, augment=cfg.augment,
                             generator=tr.gen, autocast=cfg.bf16, loss=cfg.loss, probe=tr.probe, state=state,
@@ -261,18 +256,24 @@ def _stage_b_step(tokenizer, act_norm, prop_norm, history: list):
     return step
 
 
+def _batch_state(batch: Mapping):
+    """``batch["state"]`` (float [B, S]) for the vision probe, or the error that says where it comes from."""
+    state = batch.get("state")
+    if state is None or getattr(state, "ndim", 0) != 2:
+        raise ValueError("StageBConfig.vision_probe > 0 needs batch['state'] (float [B, S], z-scored scene state) "
+                         "from batch_fn; brainvla_jax.stages.policy.stage_b_batches(with_state=True) gives it.")
+    return state
+
+
 def _vision_probe(model: OFTPolicyModel, cfg: StageBConfig, batch_fn) -> VisionProbe | None:
     """The probe for ``cfg.vision_probe > 0`` (its width from the first batch's ``state``), else None."""
     if not cfg.vision_probe:
         return None
-    first = batch_fn(0)
-    if "state" not in first or getattr(first["state"], "ndim", 0) != 2:
-        raise ValueError("StageBConfig.vision_probe > 0 needs batch['state'] (float [B, S], z-scored scene state) "
-                         "from batch_fn; brainvla_jax.stages.policy.stage_b_batches(with_state=True) gives it.")
+    width = int(_batch_state(batch_fn(0)).shape[1])
     mc = model.cfg
     with torch.random.fork_rng(devices=[]):  # its initial weights follow cfg.seed, not the caller's RNG state
         torch.manual_seed(cfg.seed + 1)
-        probe = VisionProbe(mc.n_patches * mc.n_images, mc.hidden_size, int(first["state"].shape[1]))
+        probe = VisionProbe(mc.n_patches * mc.n_images, mc.hidden_size, width)
     return probe.to(next(model.parameters()).device)
 
 
