@@ -17,9 +17,6 @@ import torch
 from brainvla_jax.config import get_pipeline
 from brainvla_jax.data.episodes import EpisodeStore
 from brainvla_jax.stages import policy as ps
-from vla_bridge.oft import stage_b_batch
-from vla_bridge.policy import BoundsQ99, select_statistics
-from vla_bridge.prismatic import preprocess_images
 
 
 def main(store_path, policy_dir, preset, split="train"):
@@ -28,23 +25,19 @@ def main(store_path, policy_dir, preset, split="train"):
     cfg = dataclasses.replace(get_pipeline(preset), stage_b_pool=0)
     bf = ps.stage_b_batches(store, 64, seed=7, cfg=cfg, split=split, crop=True)
     bs = [bf(i) for i in range(4)]
-    policy = ps.load_trained_policy(policy_dir, store)
-    model, tok = policy.model, policy.tokenizer
-    entry = select_statistics(store.stats, None)
-    act_n, prop_n = BoundsQ99(entry["action"], "action"), BoundsQ99(entry["proprio"], "proprio")
+    policy = ps.load_trained_policy(policy_dir, store)  # its own pixel / proprio / action / prompt helpers
     ims = np.concatenate([b["images"] for b in bs])
     pro = np.concatenate([b["proprio"] for b in bs])
     ins = sum([list(b["instructions"]) for b in bs], [])
-    target = act_n.normalize(torch.as_tensor(np.concatenate([b["actions"] for b in bs]))).numpy()
+    target = policy.normalize_actions(np.concatenate([b["actions"] for b in bs])).cpu().numpy()
     perm = np.random.default_rng(0).permutation(len(ins))
 
     @torch.no_grad()
-    def run(im, pr, it):
+    def run(im, pr, it):  # the normalised chunk as the model outputs it (predict() would unnormalise it)
         out = []
         for i in range(0, len(it), 32):
-            px = preprocess_images(torch.as_tensor(im[i:i + 32]), model.cfg.image_size, crop="none")
-            out.append(model(px, stage_b_batch(tok, it[i:i + 32], model.cfg),
-                             prop_n.normalize(torch.as_tensor(pr[i:i + 32])), None).float().numpy())
+            out.append(policy.model(policy.pixels(im[i:i + 32]), policy.instruction_prompts(it[i:i + 32]),
+                                    policy.normalize_proprio(pr[i:i + 32]), None).float().cpu().numpy())
         return np.concatenate(out)
 
     base = run(ims, pro, ins)
