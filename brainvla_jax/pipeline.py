@@ -8,7 +8,10 @@ per-stage commands and the experiment scripts call the same stage functions.
 
 from __future__ import annotations
 
+import os
+import sys
 import time
+import traceback
 import warnings
 from pathlib import Path
 
@@ -19,7 +22,7 @@ from brainvla_jax.stages.cache import FAMILIES
 
 
 def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool = True, seed: int = 0,
-               baselines=("wiener", "lstm", "poyo")) -> list[dict]:
+               baselines=("wiener", "lstm", "poyo"), parallel: bool | None = None) -> list[dict]:
     """synth → build → train-policy (stage B) → train-encoder (stage C) → rollout on held-out → report,
     plus the Table 1 baselines (default Wiener filter, LSTM, POYO; ``baselines="all"`` adds CycleGAN+WF,
     NDT2-style, NoMAD-inspired, SPINT, NDT3-style) on the same test sessions.
@@ -29,6 +32,13 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     seconds-scale version the tests run. Writes ``table1.md/.csv`` (Table 1 with the oracle row, and the
     instruction retrieval under it in the Markdown), ``report.json`` (rows, retrieval, timings) and per-stage
     folders.
+
+    ``parallel`` (ours; default: when there are several datasets and at least 2 CPUs) runs each dataset's
+    build → baselines → stage B → stage C → rollouts in its own process, side by side: one dataset's stages
+    keep ~1.6 of 2 cores busy on average (torch's stage B ~1.9, the JAX baselines ~1.4), two fill both. Each
+    child writes its progress bars to ``OUT/<ds>/quickstart.log``; this process prints the stage timings as
+    they arrive. A failing child stops the others and raises with the end of its log. The rows do not depend
+    on it (every stage is seeded; each process keeps the thread counts of a single one).
     """
     from brainvla_jax import evaluate
     from brainvla_jax.config import get_pipeline
@@ -53,11 +63,15 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
         synth = get_pipeline(FAMILIES[preset][datasets[0]]).synth  # "small" runs on the tiny tree
         synthetic.write_synthetic(data, preset=synth, datasets=tuple(datasets), seed=seed, progress=progress)
     tick("synth", t0)
-    rows, retrieval = [], {}
-    for ds in datasets:
-        ds_rows, retrieval[ds] = _dataset_rows(get_pipeline(FAMILIES[preset][ds]), data, ds, out / ds, baselines,
-                                               progress, tick)
-        rows += ds_rows
+    if parallel is None:
+        parallel = len(datasets) > 1 and (os.cpu_count() or 1) >= 2
+    if parallel and len(datasets) > 1:
+        per_ds = _datasets_in_parallel(preset, data, out, list(datasets), baselines, progress, timings)
+    else:
+        per_ds = {ds: _dataset_rows(get_pipeline(FAMILIES[preset][ds]), data, ds, out / ds, baselines, progress, tick)
+                  for ds in datasets}
+    rows = [r for ds in datasets for r in per_ds[ds][0]]
+    retrieval = {ds: per_ds[ds][1] for ds in datasets}
     timings["total"] = round(time.time() - t_all, 1)
     for r in rows:
         r["dataset"] = report.LABEL.get(r["dataset"], r["dataset"])
@@ -101,6 +115,112 @@ def _dataset_rows(cfg, data: Path, ds: str, d: Path, baselines, progress: bool, 
     return rows + oracle_rows, retrieval
 
 
+#: The per-dataset work of a parallel quickstart, as "module:function" (a fresh interpreter imports it by name).
+DATASET_JOB = "brainvla_jax.pipeline:_dataset_rows"
+
+
+def _datasets_in_parallel(preset: str, data: Path, out: Path, datasets: list[str], baselines, progress: bool,
+                          timings: dict, job: str = DATASET_JOB) -> dict[str, tuple[list[dict], dict]]:
+    """Run ``job`` for every dataset at once, each in its own interpreter (``python -m brainvla_jax.pipeline``:
+    nothing of this process is re-imported, so a user's script needs no ``__main__`` guard); {ds: (rows,
+    retrieval)}. A child's output (progress bars, warnings) goes to ``OUT/<ds>/quickstart.log``; its messages —
+    each stage's time, then the rows or the error — come back as JSON lines on a pipe of their own. Stage timings
+    land in ``timings`` ("h1 stage B": seconds). A child that fails, or exits without a word (killed, out of
+    memory), stops the others and raises with the end of its log."""
+    import json
+    import selectors
+    import subprocess
+
+    env = dict(os.environ)
+    # torch's OpenMP threads sleep instead of spinning while they wait (two processes share the cores; the
+    # numbers are unchanged: the thread counts are those of a single process)
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    sel, procs = selectors.DefaultSelector(), {}
+    if progress:
+        logs = ", ".join(str(out / ds / "quickstart.log") for ds in datasets)
+        print(f"[quickstart] {' and '.join(datasets)} side by side, one process each; progress bars in {logs}",
+              flush=True)
+    done: dict[str, tuple[list[dict], dict]] = {}
+    try:
+        for ds in datasets:
+            (out / ds).mkdir(parents=True, exist_ok=True)
+            r, w = os.pipe()
+            spec = dict(job=job, preset=preset, data=str(data), ds=ds, out=str(out / ds), baselines=list(baselines),
+                        progress=progress, fd=w)
+            with open(out / ds / "quickstart.log", "wb") as log:
+                procs[ds] = subprocess.Popen([sys.executable, "-m", "brainvla_jax.pipeline", json.dumps(spec)],
+                                             stdout=log, stderr=subprocess.STDOUT, pass_fds=(w,), env=env)
+            os.close(w)
+            sel.register(os.fdopen(r, "r"), selectors.EVENT_READ, ds)
+        while sel.get_map():
+            for key, _ in sel.select(timeout=5.0):
+                ds, line = key.data, key.fileobj.readline()
+                if not line:  # end of the pipe: the child has exited
+                    sel.unregister(key.fileobj)
+                    key.fileobj.close()
+                    if ds not in done:
+                        _child_failed(out, ds, f"the process exited with code {procs[ds].wait()}")
+                    continue
+                msg = json.loads(line)
+                if "tick" in msg:
+                    timings[msg["tick"]] = msg["seconds"]  # the stage names carry the dataset ("h1 stage B")
+                    if progress:
+                        print(f"[quickstart] {msg['tick']}: {msg['seconds']:.1f} s", flush=True)
+                elif "error" in msg:
+                    _child_failed(out, ds, msg["error"])
+                else:
+                    done[ds] = (msg["rows"], msg["retrieval"])
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in procs.values():
+            p.wait(timeout=60)
+        for key in list(sel.get_map().values()):
+            key.fileobj.close()
+    return done
+
+
+def _child_failed(out: Path, ds: str, why: str):
+    log = out / ds / "quickstart.log"
+    tail = log.read_text(errors="replace").splitlines()[-15:] if log.exists() else []
+    raise RuntimeError(f"quickstart: dataset {ds} failed ({why}); the other datasets were stopped. Its log, "
+                       f"{log}, ends with:\n" + "\n".join(tail))
+
+
+def _child_main(spec_json: str):
+    """A child of :func:`_datasets_in_parallel`: run ``spec["job"]`` for one dataset, messages on fd ``spec["fd"]``."""
+    import importlib
+    import json
+
+    from brainvla_jax import evaluate
+    from brainvla_jax.config import get_pipeline
+
+    spec = json.loads(spec_json)
+    pipe = os.fdopen(spec["fd"], "w")
+    module, name = spec["job"].split(":")
+    job = getattr(importlib.import_module(module), name)
+
+    def send(**msg):
+        pipe.write(json.dumps(evaluate._jsonable(msg)) + "\n")
+        pipe.flush()
+
+    def tick(stage, t0):
+        secs = round(time.time() - t0, 1)
+        print(f"[quickstart] {stage}: {secs:.1f} s", flush=True)
+        send(tick=stage, seconds=secs)
+
+    ds = spec["ds"]
+    try:
+        rows, retrieval = job(get_pipeline(FAMILIES[spec["preset"]][ds]), Path(spec["data"]), ds, Path(spec["out"]),
+                              tuple(spec["baselines"]), spec["progress"], tick)
+    except BaseException as e:  # noqa: BLE001  (told to the parent, which raises)
+        traceback.print_exc()
+        send(error=f"{type(e).__name__}: {e}")
+        sys.exit(1)
+    send(rows=rows, retrieval=retrieval)
+
+
 #: Table 1's label of the stage-B policy given the true instruction: the upper bound BrainVLA is aligned towards.
 ORACLE = "Oracle (stage B, true instruction)"
 
@@ -129,3 +249,7 @@ def retrieval_markdown(retrieval: dict) -> str:
         lines.append(f"| {report.LABEL.get(ds, ds)} | {te['top1']:.2f} | {te['top5']:.2f} | {tr['top1']:.2f} | "
                      f"{tr['top5']:.2f} | {te['n_instructions']} | {te['chance_top1']:.2f} |")
     return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":  # a dataset of a parallel quickstart (_datasets_in_parallel)
+    _child_main(sys.argv[1])
