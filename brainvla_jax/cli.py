@@ -269,9 +269,10 @@ def quickstart(out: Path = typer.Option(Path("runs/quickstart"), help="output fo
                                              "each with early stopping; measured 8 min on D2 and 26 min on D1 "
                                              "on a 2-core machine at load 3-7, docs/baselines.md)"
                                              " | a list"),
-               sequential: bool = typer.Option(False, "--sequential", help="one dataset after the other in this "
-                                               "process (default: D1 and D2 side by side, a process each, "
-                                               "progress bars in OUT/<ds>/quickstart.log)")):
+               parallel: Optional[bool] = typer.Option(None, "--parallel/--sequential", help="D1 and D2 side by "
+                                                       "side, a process each, progress bars in "
+                                                       "OUT/<ds>/quickstart.log (default: on machines of 4+ "
+                                                       "CPUs; on 2 cores they only compete)")):
     """The embedded default end to end: synth → build → train-policy → train-encoder → rollout → report."""
     from brainvla_jax import pipeline
     from brainvla_jax.baselines import resolve_baselines
@@ -281,7 +282,7 @@ def quickstart(out: Path = typer.Option(Path("runs/quickstart"), help="output fo
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--baselines")
     pipeline.quickstart(out, preset=preset, datasets=[d.strip() for d in datasets.split(",") if d.strip()],
-                        baselines=which, parallel=False if sequential else None)
+                        baselines=which, parallel=parallel)
 
 
 from brainvla_jax.falcon_cli import register as _register_falcon  # noqa: E402  (brainvla falcon-eval)

@@ -33,12 +33,11 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     instruction retrieval under it in the Markdown), ``report.json`` (rows, retrieval, timings) and per-stage
     folders.
 
-    ``parallel`` (ours; default: when there are several datasets and at least 2 CPUs) runs each dataset's
-    build → baselines → stage B → stage C → rollouts in its own process, side by side: one dataset's stages
-    keep ~1.6 of 2 cores busy on average (torch's stage B ~1.9, the JAX baselines ~1.4), two fill both. Each
-    child writes its progress bars to ``OUT/<ds>/quickstart.log``; this process prints the stage timings as
-    they arrive. A failing child stops the others and raises with the end of its log. The rows do not depend
-    on it (every stage is seeded; each process keeps the thread counts of a single one).
+    ``parallel`` (ours; default: with several datasets on a machine of at least :data:`PARALLEL_MIN_CPUS`
+    CPUs) runs each dataset's build → baselines → stage B → stage C → rollouts in its own process, side by
+    side. Each child writes its progress bars to ``OUT/<ds>/quickstart.log``; this process prints the stage
+    timings as they arrive. A failing child stops the others and raises with the end of its log. The rows do
+    not depend on it (every stage is seeded; each process keeps the thread counts of a single one).
     """
     from brainvla_jax import evaluate
     from brainvla_jax.config import get_pipeline
@@ -64,7 +63,7 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
         synthetic.write_synthetic(data, preset=synth, datasets=tuple(datasets), seed=seed, progress=progress)
     tick("synth", t0)
     if parallel is None:
-        parallel = len(datasets) > 1 and (os.cpu_count() or 1) >= 2
+        parallel = len(datasets) > 1 and (os.cpu_count() or 1) >= PARALLEL_MIN_CPUS
     if parallel and len(datasets) > 1:
         per_ds = _datasets_in_parallel(preset, data, out, list(datasets), baselines, progress, timings)
     else:
@@ -115,6 +114,12 @@ def _dataset_rows(cfg, data: Path, ds: str, d: Path, baselines, progress: bool, 
     return rows + oracle_rows, retrieval
 
 
+#: (ours) quickstart runs its datasets side by side by default from this many CPUs on. One dataset's stages keep
+#: ~1.6 of 2 cores busy (torch's stage B ~1.9, the JAX baselines ~1.4), so on 2 cores two datasets only compete:
+#: measured on the 2-core machine (2026-12-21), each ran its baselines 1.9-2.1x and its stage B 1.7-2.1x slower
+#: than alone, no faster in all (docs/benchmarks.md).
+PARALLEL_MIN_CPUS = 4
+
 #: The per-dataset work of a parallel quickstart, as "module:function" (a fresh interpreter imports it by name).
 DATASET_JOB = "brainvla_jax.pipeline:_dataset_rows"
 
@@ -146,7 +151,7 @@ def _datasets_in_parallel(preset: str, data: Path, out: Path, datasets: list[str
             (out / ds).mkdir(parents=True, exist_ok=True)
             r, w = os.pipe()
             spec = dict(job=job, preset=preset, data=str(data), ds=ds, out=str(out / ds), baselines=list(baselines),
-                        progress=progress, fd=w)
+                        progress=progress, fd=w, parent=os.getpid())
             with open(out / ds / "quickstart.log", "wb") as log:
                 procs[ds] = subprocess.Popen([sys.executable, "-m", "brainvla_jax.pipeline", json.dumps(spec)],
                                              stdout=log, stderr=subprocess.STDOUT, pass_fds=(w,), env=env)
@@ -188,6 +193,21 @@ def _child_failed(out: Path, ds: str, why: str):
                        f"{log}, ends with:\n" + "\n".join(tail))
 
 
+def _die_with_parent(parent: int):
+    """Linux: have the kernel send this child SIGTERM when its parent dies — a parent killed outright (SIGTERM
+    from a scheduler, SIGKILL) cannot stop its children itself, and they would train on, orphaned."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the parent was gone before that took effect
+        sys.exit(1)
+
+
 def _child_main(spec_json: str):
     """A child of :func:`_datasets_in_parallel`: run ``spec["job"]`` for one dataset, messages on fd ``spec["fd"]``."""
     import importlib
@@ -197,6 +217,7 @@ def _child_main(spec_json: str):
     from brainvla_jax.config import get_pipeline
 
     spec = json.loads(spec_json)
+    _die_with_parent(spec["parent"])
     pipe = os.fdopen(spec["fd"], "w")
     module, name = spec["job"].split(":")
     job = getattr(importlib.import_module(module), name)

@@ -5,7 +5,12 @@ stand-in (``job``, importable by name in the child); the real one is exercised b
 
 import os
 import shutil
+import signal
+import subprocess
+import sys
 import time
+
+from pathlib import Path
 
 import pytest
 
@@ -37,6 +42,12 @@ def dying_job(cfg, data, ds, d, baselines, progress, tick):
     if ds == "m2":
         os._exit(3)  # no message, no traceback: as a process killed for memory
     time.sleep(60)
+    return [], {}
+
+
+def sleeping_job(cfg, data, ds, d, baselines, progress, tick):
+    (d / "pid").write_text(str(os.getpid()))
+    time.sleep(120)
     return [], {}
 
 
@@ -86,3 +97,35 @@ def test_quickstart_with_a_broken_recording_fails_loudly_in_parallel(debug_store
     with pytest.raises(RuntimeError, match="dataset m2 failed \\(ValueError: .*file HDF5 cannot open"):
         pipeline.quickstart(out, preset="debug", progress=False, baselines=("wiener",), parallel=True)
     assert not (out / "table1.md").exists() and not (out / "h1" / "rollout").exists()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    st = Path(f"/proc/{pid}/stat")
+    return not (st.exists() and st.read_text().split(")")[-1].split()[0] == "Z")  # a zombie has ended
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_children_do_not_outlive_a_killed_parent(tmp_path):
+    """A parent killed outright (SIGKILL: no finally runs) must not leave its datasets training, orphaned."""
+    code = ("import sys; from pathlib import Path; from brainvla_jax import pipeline; "
+            "pipeline._datasets_in_parallel('tiny', Path(sys.argv[1]) / 'data', Path(sys.argv[1]), ['h1', 'm2'], (), "
+            f"False, {{}}, job={JOB.format('sleeping_job')!r})")
+    parent = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)])
+    pids = []
+    for _ in range(300):  # the children write their pid once they run the job
+        pids = [int(f.read_text()) for f in tmp_path.glob("*/pid") if f.read_text()]
+        if len(pids) == 2:
+            break
+        time.sleep(0.1)
+    assert len(pids) == 2 and all(_alive(p) for p in pids)
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    for _ in range(100):
+        if not any(_alive(p) for p in pids):
+            break
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in pids), "a child outlived its killed parent"
