@@ -36,8 +36,9 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     ``parallel`` (ours; default: with several datasets on a machine of at least :data:`PARALLEL_MIN_CPUS`
     CPUs) runs each dataset's build → baselines → stage B → stage C → rollouts in its own process, side by
     side. Each child writes its progress bars to ``OUT/<ds>/quickstart.log``; this process prints the stage
-    timings as they arrive. A failing child stops the others and raises with the end of its log. The rows do
-    not depend on it (every stage is seeded; each process keeps the thread counts of a single one).
+    timings as they arrive. A failing child stops the others and raises with the end of its log. Each dataset
+    keeps its seeds and thread counts, so the rows agree with a sequential run's up to the float noise that two
+    sequential runs also show (identical on the debug preset; docs/method.md, session 9).
     """
     from brainvla_jax import evaluate
     from brainvla_jax.config import get_pipeline

@@ -255,3 +255,37 @@ def test_stage_c_init_from_starts_from_the_given_encoder(debug_stores, debug_pol
     with pytest.raises(ValueError, match="expected a finished stage C run directory"):
         encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / "bad", debug_policy_m2, objective="both", steps=1,
                               progress=False, init_from=tmp_path / "nothing")
+
+
+def test_stage_c_pool_batches_are_the_pool_samples_without_reading_the_store_per_step(debug_stores, monkeypatch):
+    """With a frame pool (the tiny presets), a step's batch is its pool samples' own pose, chunk, instruction id,
+    spike tokens and frame — the same batch as reading those arrays from the store at each step — and the steps
+    no longer read pose / chunk / instruction id from the store (the pool read them once)."""
+    from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.data.samples import StoreSampler
+
+    cfg = dataclasses.replace(get_pipeline("debug-d2"), stage_b_pool=16)
+
+    def frames(qpos, mocap):  # a frame that names its sample: its qpos, broadcast
+        return np.broadcast_to(np.asarray(qpos, np.float32)[:, None, None, :1], (len(qpos), 2, 2, 3)).copy()
+
+    with EpisodeStore(debug_stores["m2"]) as s:
+        sampler = StoreSampler(s, "train", cfg.stage_c_batch, seed=0)
+        batch = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, frames)
+        pidx = np.sort(np.random.default_rng([1, 54321]).choice(len(sampler), 16, replace=False))
+        expected = []
+        for step in range(4):  # the reference: the step's pool samples, read from the store now
+            idx = pidx[np.random.default_rng([1, step]).integers(0, 16, cfg.stage_c_batch)]
+            e = sampler.arrays(idx, ("pose", "chunk", "instruction_id", "qpos", "mocap_pos"))
+            e.update(sampler.tokens(idx))
+            e["images"] = frames(e.pop("qpos"), e.pop("mocap_pos"))
+            expected.append(e)
+        reads = []
+        real_bins = s.bins
+        monkeypatch.setattr(s, "bins", lambda rows, names: reads.append(tuple(names)) or real_bins(rows, names))
+        for step, e in enumerate(expected):
+            b = batch(step)
+            assert set(b) == set(e)
+            for k in e:
+                np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(e[k]), err_msg=k)
+    assert not [r for r in reads if {"pose", "chunk", "instruction_id"} & set(r)], reads

@@ -273,6 +273,10 @@ def _stage_c_validate_fn(cfg, objective: str, state, policy, lang, val_batches: 
     return validate
 
 
+#: the per-sample arrays a stage-C batch of the frame pool carries beside its images and spike tokens
+_POOL_ARRAYS = ("pose", "chunk", "instruction_id")
+
+
 def _stage_c_batch_fn(cfg, objective: str, sampler, frames):
     """``train_batch(step)``: a sampler batch, or (objective with frames and ``cfg.stage_b_pool > 0``) one drawn
     from a fixed pool of pre-rendered training samples; its spike windows drift-augmented when
@@ -280,20 +284,22 @@ def _stage_c_batch_fn(cfg, objective: str, sampler, frames):
     pool = None
     if objective != "align" and cfg.stage_b_pool > 0:
         # (ours) the stage-B frame pool for stage C too: a fixed set of training samples rendered once (64 at a
-        # time); each step draws its batch from it and tokenises the spike windows on the fly
+        # time), their poses, chunks and instruction ids read once with them; each step draws its batch from it
+        # and tokenises the spike windows on the fly (reading the three arrays from the store per step was 11 %
+        # of a tiny stage C step)
         rng0 = np.random.default_rng([1, 54321])
         pidx = np.sort(rng0.choice(len(sampler), min(cfg.stage_b_pool, len(sampler)), replace=False))
-        pa = sampler.arrays(pidx, ("qpos", "mocap_pos"))
+        pa = sampler.arrays(pidx, ("qpos", "mocap_pos", *_POOL_ARRAYS))
         pool = dict(idx=pidx, images=np.concatenate([np.asarray(frames(pa["qpos"][i:i + 64], pa["mocap_pos"][i:i + 64]))
-                                                     for i in range(0, len(pidx), 64)]))
+                                                     for i in range(0, len(pidx), 64)]),
+                    **{n: pa[n] for n in _POOL_ARRAYS})
 
     def train_batch(step):
         if pool is None:
             return sampler.batch(step, names=_SAMPLE_NAMES)
         k = np.random.default_rng([1, int(step)]).integers(0, len(pool["idx"]), cfg.stage_c_batch)
-        idx = pool["idx"][k]
-        b = sampler.arrays(idx, ("pose", "chunk", "instruction_id"))
-        b.update(sampler.tokens(idx))
+        b = {n: pool[n][k] for n in _POOL_ARRAYS}
+        b.update(sampler.tokens(pool["idx"][k]))
         b["images"] = pool["images"][k]
         return b
 
