@@ -111,3 +111,30 @@ def test_build_requires_training_sessions(tmp_path):
         build.build_from_recordings({"train": [], "test": []}, tmp_path / "x.h5", dataset="h1")
     with pytest.raises(ValueError, match="'h1' or 'm2'"):
         build.build_from_recordings({"train": [object()]}, tmp_path / "x.h5", dataset="h3")
+
+
+@pytest.mark.parametrize("in_memory", [True, False])
+def test_bins_gathers_the_stored_values_in_any_order_from_memory_or_file(debug_stores, monkeypatch, in_memory):
+    """``EpisodeStore.bins`` returns each row's stored values in the order asked (unsorted, repeated rows),
+    whether the column is kept in memory after its first read (small columns) or read per call (above
+    ``MEM_COLUMN_BYTES``); kept columns are not read from the file again."""
+    from brainvla_jax.data import episode_store
+
+    if not in_memory:
+        monkeypatch.setattr(episode_store, "MEM_COLUMN_BYTES", 0)
+    names = ("pose", "chunk", "instruction_id", "eval_mask")
+    with h5py.File(debug_stores["m2"], "r") as f:
+        whole = {n: f["bins"][n][()] for n in names}
+    rows = np.random.default_rng(0).integers(0, len(whole["pose"]), 300)  # unsorted, with repeats
+    with EpisodeStore(debug_stores["m2"]) as s:
+        reads = []
+        real = s._read
+        monkeypatch.setattr(s, "_read", lambda name, sel=(): reads.append(name) or real(name, sel))
+        for _ in range(3):
+            b = s.bins(rows, names)
+            for n in names:
+                np.testing.assert_array_equal(b[n], whole[n][rows], err_msg=n)
+                assert b[n].dtype == whole[n].dtype
+        assert s.bins(rows[:0], names)["chunk"].shape == (0, *whole["chunk"].shape[1:])
+    per_name = {n: reads.count(f"bins/{n}") for n in names}
+    assert set(per_name.values()) == ({1} if in_memory else {4}), per_name

@@ -79,6 +79,11 @@ class SessionSpikes:
     bin_end: np.ndarray
 
 
+#: (ours) per-bin columns up to this size are kept in memory after their first read (:meth:`EpisodeStore.bins`);
+#: a tiny store's largest (``chunk``) is 6 MB; larger columns are read per call
+MEM_COLUMN_BYTES = 64 << 20
+
+
 class EpisodeStore:
     """Lazy reader of an episode store file. Use as a context manager or call :meth:`close`."""
 
@@ -96,6 +101,7 @@ class EpisodeStore:
             why = why if len(why) <= 120 else why[:117] + "..."
             raise ValueError(f"episode store {self.path} is not a readable HDF5 file ({why}); rebuild it with "
                              "`brainvla build`") from e
+        self._mem: dict[str, np.ndarray] = {}  # per-bin columns read whole (see :meth:`bins`)
         self._validate()
 
     # -- validation ------------------------------------------------------------------------------------------
@@ -315,18 +321,34 @@ class EpisodeStore:
         return dict(self._f["sessions"][session].attrs)
 
     def bins(self, rows: np.ndarray, names: Iterable[str]) -> dict[str, np.ndarray]:
-        """Gather per-bin arrays at global bin ``rows`` (sorted access for h5py, then restored order)."""
+        """Gather per-bin arrays at global bin ``rows`` (sorted access for h5py, then restored order).
+
+        (ours) A column of at most :data:`MEM_COLUMN_BYTES` is read whole on its first use and gathered in memory
+        afterwards (the same values): h5py's per-call fancy-index reads were 11 % of a tiny stage-C step and 20 %
+        of a POYO step (py-spy, docs/benchmarks.md); larger columns are read per call as before."""
         rows = np.asarray(rows)
         order = np.argsort(rows, kind="stable")
         uniq, inv = np.unique(rows[order], return_inverse=True)
         out = {}
         for nm in names:
-            data = self._read(f"bins/{nm}", uniq if len(uniq) else slice(0, 0))
+            col = self._column(nm)
+            if col is not None:
+                data = col[uniq]
+            else:
+                data = self._read(f"bins/{nm}", uniq if len(uniq) else slice(0, 0))
             tmp = data[inv]
             res = np.empty_like(tmp)
             res[order] = tmp
             out[nm] = res
         return out
+
+    def _column(self, name: str) -> np.ndarray | None:
+        """The whole per-bin column ``name`` in memory if it fits :data:`MEM_COLUMN_BYTES` (read on first use),
+        else None."""
+        col = self._mem.get(name)
+        if col is None and self._f[f"bins/{name}"].nbytes <= MEM_COLUMN_BYTES:
+            col = self._mem[name] = self._read(f"bins/{name}")
+        return col
 
     def training_rows(self, split: str = "train") -> np.ndarray:
         """Global bin rows usable as training samples: inside an episode of ``split``, with an instruction
