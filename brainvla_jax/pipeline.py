@@ -181,7 +181,11 @@ def _datasets_in_parallel(preset: str, data: Path, out: Path, datasets: list[str
             if p.poll() is None:
                 p.terminate()
         for p in procs.values():
-            p.wait(timeout=60)
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:  # a child that ignores SIGTERM
+                p.kill()
+                p.wait()
         for key in list(sel.get_map().values()):
             key.fileobj.close()
     return done
