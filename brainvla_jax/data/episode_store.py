@@ -324,8 +324,9 @@ class EpisodeStore:
         """Gather per-bin arrays at global bin ``rows`` (sorted access for h5py, then restored order).
 
         (ours) A column of at most :data:`MEM_COLUMN_BYTES` is read whole on its first use and gathered in memory
-        afterwards (the same values): h5py's per-call fancy-index reads were 11 % of a tiny stage-C step and 20 %
-        of a POYO step (py-spy, docs/benchmarks.md); larger columns are read per call as before."""
+        afterwards (the same values): h5py's per-call fancy-index reads were 11 % of a tiny stage-C step and ~20 %
+        of a POYO step's host samples (py-spy; POYO's overlap JAX's asynchronous compute, so it did not get faster:
+        docs/benchmarks.md); larger columns are read per call as before."""
         rows = np.asarray(rows)
         order = np.argsort(rows, kind="stable")
         uniq, inv = np.unique(rows[order], return_inverse=True)
