@@ -55,7 +55,7 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     def tick(name, t0):
         timings[name] = round(time.time() - t0, 1)
         if progress:
-            print(f"[quickstart] {name}: {timings[name]:.1f} s", flush=True)
+            print(_stage_line(name, timings[name]), flush=True)
 
     t0 = time.time()
     data = out / "data"
@@ -84,6 +84,11 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     print(md.read_text())
     print(f"[quickstart] total {timings['total']:.0f} s; outputs in {out}")
     return rows
+
+
+def _stage_line(stage: str, seconds: float) -> str:
+    """The line printed when a stage ends ("[quickstart] h1 stage B: 161.4 s"), in this process or a child's log."""
+    return f"[quickstart] {stage}: {seconds:.1f} s"
 
 
 def _dataset_rows(cfg, data: Path, ds: str, d: Path, baselines, progress: bool, tick) -> tuple[list[dict], dict]:
@@ -171,7 +176,7 @@ def _datasets_in_parallel(preset: str, data: Path, out: Path, datasets: list[str
                 if "tick" in msg:
                     timings[msg["tick"]] = msg["seconds"]  # the stage names carry the dataset ("h1 stage B")
                     if progress:
-                        print(f"[quickstart] {msg['tick']}: {msg['seconds']:.1f} s", flush=True)
+                        print(_stage_line(msg["tick"], msg["seconds"]), flush=True)
                 elif "error" in msg:
                     _child_failed(out, ds, msg["error"])
                 else:
@@ -233,7 +238,7 @@ def _child_main(spec_json: str):
 
     def tick(stage, t0):
         secs = round(time.time() - t0, 1)
-        print(f"[quickstart] {stage}: {secs:.1f} s", flush=True)
+        print(_stage_line(stage, secs), flush=True)
         send(tick=stage, seconds=secs)
 
     ds = spec["ds"]
