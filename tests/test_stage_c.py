@@ -289,3 +289,95 @@ def test_stage_c_pool_batches_are_the_pool_samples_without_reading_the_store_per
             for k in e:
                 np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(e[k]), err_msg=k)
     assert not [r for r in reads if {"pose", "chunk", "instruction_id"} & set(r)], reads
+
+
+# ---- the frozen policy's vision tokens computed once (stage C's pool and validation batches) --------------------
+
+def test_vision_tokens_stand_in_for_the_images_of_a_frozen_policy(captured):
+    """``vision=`` (the images' ``vision_tokens``, computed earlier) gives the same loss, gradient and prediction
+    as the images themselves, and is what the policy reads: another frame's tokens change them."""
+    b, pol = captured["batch"], captured["policy"]
+    enc_batch = {k: v for k, v in b.items() if k not in ("images", "proprio", "actions")}
+    z = captured["enc_apply"](captured["params"], enc_batch)
+    pn, an = pol.normalize_proprio(b["proprio"]), pol.normalize_actions(b["actions"])
+    vis = pol.vision_tokens(b["images"])
+    assert vis.shape == (len(b["images"]), pol.cfg.n_patches * pol.cfg.n_images, pol.cfg.hidden_size)
+    l_img, g_img = pol.action_loss_and_grad(z, b["images"], pn, an)
+    l_vis, g_vis = pol.action_loss_and_grad(z, None, pn, an, vision=vis)
+    assert float(l_vis) == pytest.approx(float(l_img), rel=1e-5)
+    np.testing.assert_allclose(np.asarray(g_vis), np.asarray(g_img), rtol=1e-4, atol=1e-7)
+    p_img = pol.predict(b["images"], b["proprio"], latents=z)
+    np.testing.assert_allclose(pol.predict(None, b["proprio"], latents=z, vision=vis).numpy(), p_img.numpy(),
+                               rtol=1e-4, atol=1e-6)
+    rolled = vis.roll(1, dims=0)  # each sample gets its neighbour's frame
+    l_other, _ = pol.action_loss_and_grad(z, None, pn, an, vision=rolled)
+    assert abs(float(l_other) - float(l_img)) > 1e-6
+    with pytest.raises(ValueError, match="patches"):
+        pol.action_loss_and_grad(z, None, pn, an, vision=vis[:, :-1])
+
+
+def test_stage_c_pool_holds_vision_tokens_in_place_of_frames(debug_stores, monkeypatch):
+    """With the frozen policy's ``vision_tokens`` given, the pool keeps each pooled frame's tokens and a batch
+    carries the tokens of its own samples (not the frames); above ``VISION_POOL_BYTES`` it keeps the frames."""
+    import torch
+
+    from brainvla_jax.data.episodes import EpisodeStore
+    from brainvla_jax.data.samples import StoreSampler
+
+    cfg = dataclasses.replace(get_pipeline("debug-d2"), stage_b_pool=16)
+
+    def frames(qpos, mocap):  # a frame that names its sample: its qpos, broadcast
+        return np.broadcast_to(np.asarray(qpos, np.float32)[:, None, None, :1], (len(qpos), 2, 2, 3)).copy()
+
+    calls = []
+
+    def vision(images):  # tokens that name their frame
+        calls.append(len(images))
+        return torch.from_numpy(np.asarray(images, np.float32).reshape(len(images), 4, 3)) * 2
+
+    with EpisodeStore(debug_stores["m2"]) as s:
+        sampler = StoreSampler(s, "train", cfg.stage_c_batch, seed=0)
+        plain = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, frames)
+        cached = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, frames, vision)
+        n_calls = len(calls)
+        for step in range(3):
+            p, c = plain(step), cached(step)
+            assert "images" not in c and set(c) == set(p) - {"images"} | {"vision"}
+            np.testing.assert_array_equal(c["vision"].numpy(), vision(p["images"]).numpy())
+            for k in set(p) - {"images"}:
+                np.testing.assert_array_equal(np.asarray(c[k]), np.asarray(p[k]), err_msg=k)
+        assert calls[:n_calls] and sum(calls[:n_calls]) <= 16 + 64  # the pool's frames once (+ the sizing head)
+        monkeypatch.setattr(encoder_stage, "VISION_POOL_BYTES", 16 * 4 * 3 * 4 - 1)
+        over = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, frames, vision)
+        assert "images" in over(0) and "vision" not in over(0)
+
+
+def test_stage_c_with_pooled_vision_tokens_trains_as_with_frames(debug_stores, debug_policy_m2, tmp_path,
+                                                                 monkeypatch):
+    """End to end through ``stage_c`` with a frame pool: the steps hand the policy vision tokens (no frames),
+    and the run's losses equal those of the same run with the cache switched off (frames every step)."""
+    import csv
+
+    import vla_bridge.train as vt
+
+    cfg = dataclasses.replace(get_pipeline("debug-d2"), stage_b_pool=16)
+    seen = []
+    real = vt.make_stage_c_step
+
+    def spy(*a, **kw):
+        step = real(*a, **kw)
+        return lambda p, o, b: (seen.append(set(b)), step(p, o, b))[1]
+
+    monkeypatch.setattr(vt, "make_stage_c_step", spy)
+    rows = {}
+    for name, cap in (("cached", encoder_stage.VISION_POOL_BYTES), ("frames", 0)):
+        monkeypatch.setattr(encoder_stage, "VISION_POOL_BYTES", cap)
+        seen.clear()
+        encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / name, debug_policy_m2, objective="both", steps=2,
+                              progress=False)
+        assert all(("vision" in k) == (name == "cached") and ("images" in k) == (name == "frames") for k in seen)
+        rows[name] = list(csv.DictReader(open(tmp_path / name / "log.csv")))
+    for a, b in zip(rows["cached"], rows["frames"], strict=True):
+        for k in ("loss", "action_loss", "align_loss", "val_loss"):
+            if a[k] or b[k]:
+                assert float(a[k]) == pytest.approx(float(b[k]), rel=1e-4, abs=1e-6), (k, a, b)

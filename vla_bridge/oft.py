@@ -198,7 +198,11 @@ class OFTPolicyModel(nn.Module):
         q = self.action_head.queries
         if q is not None:
             rel = (pos - start).clamp(0, cfg.n_action_tokens - 1)
-            emb = emb + q.to(emb.dtype)[rel] * act[..., None].to(emb.dtype)
+            # an embedding lookup, not ``q[rel]``: the backward of advanced indexing is an accumulating
+            # index_put_, which on CPU adds with atomics in whatever order the threads meet (the queries' gradient
+            # then differs in the last bit from run to run, and stage B drifts apart over training); embedding's
+            # backward sums in a fixed order
+            emb = emb + F.embedding(rel.expand(emb.shape[0], -1), q.to(emb.dtype)) * act[..., None].to(emb.dtype)
         if slot_embeddings is not None:
             if prompt.slot_start is None:
                 raise ValueError("slot_embeddings given but the prompt batch has no neural slots; build it with "
@@ -211,15 +215,24 @@ class OFTPolicyModel(nn.Module):
             emb = torch.cat([emb[:, :s], slot_embeddings.to(emb.dtype), emb[:, s + n:]], dim=1)
         return emb
 
-    def forward(self, pixels: torch.Tensor, prompt: PromptBatch, proprio_norm: torch.Tensor | None = None,
-                slot_embeddings: torch.Tensor | None = None, return_vision: bool = False):
+    def forward(self, pixels: torch.Tensor | None, prompt: PromptBatch, proprio_norm: torch.Tensor | None = None,
+                slot_embeddings: torch.Tensor | None = None, return_vision: bool = False,
+                patches: torch.Tensor | None = None):
         """Normalised action chunk [B, chunk, A]; ``return_vision=True``: (chunk, the projected patch tokens
-        [B, n_patches·n_images, D] the decoder saw), for stage B's vision probe (ours, tiny presets)."""
+        [B, n_patches·n_images, D] the decoder saw), for stage B's vision probe (ours, tiny presets).
+
+        patches: the projected patch tokens of these observations computed earlier (:meth:`vision_tokens`;
+        then ``pixels`` is not read) — for a frozen policy whose images repeat (stage C's frame pool)."""
         cfg = self.cfg
         bb = self.backbone
         emb = self.embed_prompt(prompt, slot_embeddings)
         b = emb.shape[0]
-        vis = patches = bb.patch_embeddings(pixels.to(emb.dtype)).to(emb.dtype)  # backbone dtype = embedding dtype
+        if patches is None:
+            patches = self.vision_tokens(pixels.to(emb.dtype))
+        elif patches.shape[1:] != (cfg.n_patches * cfg.n_images, emb.shape[2]):
+            raise ValueError(f"patches: expected [B, {cfg.n_patches * cfg.n_images}, {emb.shape[2]}] projected patch "
+                             f"tokens, got {tuple(patches.shape)}.")
+        vis = patches = patches.to(emb.dtype)  # backbone dtype = embedding dtype
         if vis.shape[0] != b:
             raise ValueError(f"images: got {vis.shape[0]} observations for {b} prompts.")
         if cfg.use_proprio:
@@ -240,6 +253,11 @@ class OFTPolicyModel(nn.Module):
         act_hidden = torch.gather(hidden, 1, idx[..., None].expand(-1, -1, hidden.shape[2]))
         actions = self.action_head(act_hidden.to(self.action_head.model.fc1.weight.dtype))
         return (actions, patches) if return_vision else actions
+
+    def vision_tokens(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Projected patch tokens [B, n_patches·n_images, D] of preprocessed pixels [B·n_images, 6, S, S] (what
+        :meth:`forward` puts between BOS and the prompt)."""
+        return self.backbone.patch_embeddings(pixels)
 
     # language targets for the alignment loss --------------------------------------------------------------------
     def language_embedding(self, tok: PromptTokenizer, instruction: str) -> torch.Tensor:

@@ -157,6 +157,19 @@ class TorchVLAPolicy:
         img = to_torch(images, device=self.device)
         return preprocess_images(img, self.cfg.image_size, crop=self.image_crop)
 
+    @torch.no_grad()
+    def vision_tokens(self, images: Any, chunk: int = 64) -> torch.Tensor:
+        """The frozen policy's projected patch tokens of uint8 images [B, H, W, 3] -> [B, n_patches·n_images, D]
+        on the policy device (``chunk`` observations at a time), for ``vision=`` of :meth:`predict` and
+        :meth:`action_loss_and_grad`: with a frozen policy they are a function of the image alone, so a fixed
+        set of frames (stage C's pool and validation batches) runs its vision backbone once (ours)."""
+        n = len(images)
+        out = []
+        for i in range(0, n, chunk):
+            with self._autocast():
+                out.append(self.model.vision_tokens(self.pixels(images[i:i + chunk])))
+        return torch.cat(out) if out else torch.empty(0)
+
     def normalize_proprio(self, proprio: Any) -> torch.Tensor:
         return self.proprio_norm.normalize(to_torch(proprio, device=self.device, dtype=torch.float32))
 
@@ -187,12 +200,13 @@ class TorchVLAPolicy:
     # inference -------------------------------------------------------------------------------------------------
     @torch.no_grad()
     def predict(self, images: Any, proprio: Any, *, instructions: Sequence[str] | None = None,
-                latents: Any = None) -> torch.Tensor:
-        """Raw action chunk float32 [B, chunk, A] (torch) from raw inputs; exactly one conditioning."""
+                latents: Any = None, vision: torch.Tensor | None = None) -> torch.Tensor:
+        """Raw action chunk float32 [B, chunk, A] (torch) from raw inputs; exactly one conditioning.
+        vision: :meth:`vision_tokens` of ``images`` computed earlier (then ``images`` is not read; may be None)."""
         if (instructions is None) == (latents is None):
             raise ValueError("predict: pass exactly one of instructions= (stage B / oracle) or latents= (neural).")
-        px = self.pixels(images)
-        b = px.shape[0] // self.cfg.n_images
+        px = None if vision is not None else self.pixels(images)
+        b = len(vision) if vision is not None else px.shape[0] // self.cfg.n_images
         pn = self.normalize_proprio(proprio) if self.cfg.use_proprio else None
         if latents is not None:
             z = to_torch(latents, device=self.device)
@@ -202,7 +216,7 @@ class TorchVLAPolicy:
                 raise ValueError(f"got {len(instructions)} instructions for {b} observations.")
             z, prompt = None, self.instruction_prompts(instructions)
         with self._autocast():
-            a_n = self.model(px, prompt, pn, z)
+            a_n = self.model(px, prompt, pn, z, patches=vision)
         return self.unnormalize_actions(a_n)
 
     def infer(self, obs) -> "Any":
@@ -220,19 +234,20 @@ class TorchVLAPolicy:
         return torch_to_jax(out.float().contiguous())
 
     # stage C ---------------------------------------------------------------------------------------------------
-    def action_loss_and_grad(self, z: Any, images: Any, proprio_norm: Any, actions_norm: Any
-                             ) -> tuple[torch.Tensor, torch.Tensor]:
+    def action_loss_and_grad(self, z: Any, images: Any, proprio_norm: Any, actions_norm: Any,
+                             vision: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """L1 (``action_loss="mse"``: MSE) action loss of the frozen policy conditioned on neural slots ``z`` and its gradient w.r.t. ``z``.
 
         z [B, 38, D] (JAX/torch; any float dtype), images uint8 [B, H, W, 3], proprio_norm [B, P] and
         actions_norm [B, chunk, A] normalised. Returns (loss scalar float32, dL/dz with z's shape and dtype).
         Only ``z`` receives a gradient (policy parameters are frozen; torch.autograd.grad touches no .grad).
+        vision: :meth:`vision_tokens` of ``images`` computed earlier (then ``images`` is not read).
         """
         zt = to_torch(z, device=self.device).detach()
         if not zt.is_floating_point():
             raise ValueError(f"z must be floating point, got {zt.dtype}.")
         zt = zt.clone().requires_grad_(True)  # own buffer: JAX's memory is never written by autograd
-        px = self.pixels(images)
+        px = None if vision is not None else self.pixels(images)
         b = zt.shape[0]
         pn = to_torch(proprio_norm, device=self.device, dtype=torch.float32) if self.cfg.use_proprio else None
         an = to_torch(actions_norm, device=self.device, dtype=torch.float32)
@@ -241,7 +256,7 @@ class TorchVLAPolicy:
                              f"{tuple(an.shape)}.")
         prompt = fixed_slot_batch(self.tokenizer, b, self.cfg).to(self.device)
         with torch.enable_grad(), self._autocast():
-            pred = self.model(px, prompt, pn, zt)
+            pred = self.model(px, prompt, pn, zt, patches=vision)
         dt = torch.promote_types(pred.dtype, torch.float32)  # float32 for bf16, float64 kept (gradient checks)
         lf = F.mse_loss if self.action_loss == "mse" else F.l1_loss
         loss = lf(pred.to(dt), an.to(dt))

@@ -60,10 +60,11 @@ def load_frozen_policy(policy_dir, stats, instructions: str, conditioning="auto"
                           image_crop="none", conditioning=conditioning, action_loss=loss)
 
 
-def validation_action_l1(policy: TorchVLAPolicy, images, proprio, actions, latents) -> float:
-    """Mean L1 between the policy's (re-normalised) predicted chunk and the normalised target chunk."""
+def validation_action_l1(policy: TorchVLAPolicy, images, proprio, actions, latents, vision=None) -> float:
+    """Mean L1 between the policy's (re-normalised) predicted chunk and the normalised target chunk
+    (vision: the images' :meth:`TorchVLAPolicy.vision_tokens`, computed earlier)."""
     with torch.no_grad():
-        pred = policy.predict(images, np.asarray(proprio, np.float32), latents=latents)
+        pred = policy.predict(images, np.asarray(proprio, np.float32), latents=latents, vision=vision)
     an = policy.normalize_actions(np.asarray(actions, np.float32))
     pn = policy.normalize_actions(np.asarray(pred, np.float32))
     return float((pn - an).abs().mean())

@@ -50,7 +50,7 @@ from vla_bridge.prismatic import preprocess_images
 from vla_bridge.tokenizer import PromptTokenizer
 
 #: Batch entries read by the torch policy in stage C; the encoder / alignment functions get the rest.
-TORCH_KEYS = ("images", "proprio", "actions", "proprio_norm", "actions_norm", "instructions")
+TORCH_KEYS = ("images", "proprio", "actions", "proprio_norm", "actions_norm", "instructions", "vision")
 
 
 @dataclass(frozen=True)
@@ -372,13 +372,13 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
 # ---------------------------------------------------------------------------------------------------------------
 # stage C
 
-def policy_action_loss_and_grad(policy: TorchVLAPolicy, z, images, proprio_norm, actions_norm):
+def policy_action_loss_and_grad(policy: TorchVLAPolicy, z, images, proprio_norm, actions_norm, vision=None):
     """Torch half of stage C: (L1 loss, dL/dZ) of the frozen policy; see
     :meth:`TorchVLAPolicy.action_loss_and_grad`. The policy must be frozen (eval, no parameter grads)."""
     if policy.model.training or any(p.requires_grad for p in policy.model.parameters()):
         raise ValueError("stage C needs a frozen policy (eval mode, requires_grad False); construct "
                          "TorchVLAPolicy(..., freeze=True).")
-    return policy.action_loss_and_grad(z, images, proprio_norm, actions_norm)
+    return policy.action_loss_and_grad(z, images, proprio_norm, actions_norm, vision=vision)
 
 
 def _norm_inputs(policy: TorchVLAPolicy, batch: Mapping):
@@ -395,7 +395,7 @@ def _torch_half(policy, z, batch):
     import jax
 
     pn, an = _norm_inputs(policy, batch)
-    loss_a, dz = policy_action_loss_and_grad(policy, z, batch["images"], pn, an)
+    loss_a, dz = policy_action_loss_and_grad(policy, z, batch.get("images"), pn, an, vision=batch.get("vision"))
     dz_j = torch_to_jax(dz.contiguous())
     zdev = next(iter(z.devices()))
     if next(iter(dz_j.devices())) != zdev:

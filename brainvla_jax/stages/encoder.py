@@ -101,7 +101,7 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
         state = _warm_start(state, init_from, out_dim)
     sampler = StoreSampler(store, "train", cfg.stage_c_batch, seed=1, fraction=fraction, subset_seed=fraction_seed)
     frames = FrameRenderer(datasets.store_env(store, cfg), crop=True)
-    val_batches = _stage_c_val_batches(cfg, store, objective, frames)
+    val_batches = _stage_c_val_batches(cfg, store, objective, frames, policy.vision_tokens)
     validate = _stage_c_validate_fn(cfg, objective, state, policy, lang, val_batches) if val_batches else None
     loop = LoopConfig(total_steps=total, ckpt_every=cfg.ckpt_every, eval_every=cfg.ckpt_every if validate else 0,
                       eval_at_end=True, patience=cfg.stage_c_patience if validate else None,
@@ -110,7 +110,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     ckpts = StageCCheckpoints(Checkpointer(out / "ckpt", keep=3), objective,
                               out / "early_stopping.json" if validate else None)
     state, hist = run_loop(state, _stage_c_step_fn(cfg, objective, state, policy, frames, lang),
-                           _stage_c_batch_fn(cfg, objective, sampler, frames), loop, eval_fn=validate,
+                           _stage_c_batch_fn(cfg, objective, sampler, frames, policy.vision_tokens), loop,
+                           eval_fn=validate,
                            ckpts=ckpts, best_ckpts=OrbaxCheckpoints(Checkpointer(out / "ckpt_best", keep=1)),
                            run_id=run.run_id, log_header=list(_LOG_HEADER), log_row=_stage_c_log_row)
     ran = int(state.step) > hist.start_step
@@ -217,16 +218,20 @@ def _stage_c_step_fn(cfg, objective: str, state, policy, frames, lang):
     def action_step(state, b, step):
         enc = enc_inputs(b)
         enc.update(key=jax.random.fold_in(state.rng, step),
-                   images=b["images"] if "images" in b else frames(b["qpos"], b["mocap_pos"]),
                    proprio=b["pose"].astype(np.float32), actions=b["chunk"].astype(np.float32))
+        if "vision" in b:  # the pool's frozen vision tokens: the images are not read
+            enc["vision"] = b["vision"]
+        else:
+            enc["images"] = b["images"] if "images" in b else frames(b["qpos"], b["mocap_pos"])
         params, opt_state, m = cstep(state.params, state.opt_state, enc)
         return state.replace(params=params, opt_state=opt_state, step=state.step + 1), m
 
     return action_step
 
 
-def _stage_c_val_batches(cfg, store: EpisodeStore, objective: str, frames) -> list[dict]:
-    """Fixed batches of the validation sessions (their frames rendered once when the objective needs them);
+def _stage_c_val_batches(cfg, store: EpisodeStore, objective: str, frames, vision=None) -> list[dict]:
+    """Fixed batches of the validation sessions (their frames rendered once when the objective needs them, and
+    with ``vision`` (the frozen policy's ``vision_tokens``) their vision tokens computed once too);
     empty when the store has no validation samples (then training runs for the full budget)."""
     from brainvla_jax.data.samples import StoreSampler
 
@@ -237,6 +242,8 @@ def _stage_c_val_batches(cfg, store: EpisodeStore, objective: str, frames) -> li
         if objective != "align":  # the validation frames are fixed: render them once
             for vb in val_batches:
                 vb["images"] = frames(vb["qpos"], vb["mocap_pos"])
+                if vision is not None:
+                    vb["vision"] = vision(vb["images"])
     except ValueError:
         pass  # no validation samples: train for the full budget
     return val_batches
@@ -266,7 +273,7 @@ def _stage_c_validate_fn(cfg, objective: str, state, policy, lang, val_batches: 
                 continue
             from vla_bridge.stages import validation_action_l1
 
-            lact = validation_action_l1(policy, vb["images"], vb["pose"], vb["chunk"], z)
+            lact = validation_action_l1(policy, vb["images"], vb["pose"], vb["chunk"], z, vision=vb.get("vision"))
             tot.append(lact + (cfg.lambda_align * la if objective == "both" else 0.0))
         return {"loss": float(np.mean(tot))}
 
@@ -277,10 +284,28 @@ def _stage_c_validate_fn(cfg, objective: str, state, policy, lang, val_batches: 
 _POOL_ARRAYS = ("pose", "chunk", "instruction_id")
 
 
-def _stage_c_batch_fn(cfg, objective: str, sampler, frames):
+#: the most memory stage C's pool may spend on the frozen policy's vision tokens (else they are computed per step)
+VISION_POOL_BYTES = 2 << 30
+
+
+def _pool_vision(vision, images: np.ndarray):
+    """The frozen policy's vision tokens of the pool's images, or None where they would exceed
+    :data:`VISION_POOL_BYTES` (sized from the first 64)."""
+    head = vision(images[:64])
+    per = head.element_size() * head[0].numel() if len(head) else 0
+    if per * len(images) > VISION_POOL_BYTES:
+        return None
+    return vision(images)
+
+
+def _stage_c_batch_fn(cfg, objective: str, sampler, frames, vision=None):
     """``train_batch(step)``: a sampler batch, or (objective with frames and ``cfg.stage_b_pool > 0``) one drawn
     from a fixed pool of pre-rendered training samples; its spike windows drift-augmented when
-    ``cfg.stage_c_unit_dropout`` / ``cfg.stage_c_unit_swap`` are set (validation batches never are)."""
+    ``cfg.stage_c_unit_dropout`` / ``cfg.stage_c_unit_swap`` are set (validation batches never are).
+    vision(images) -> tokens: the frozen policy's ``vision_tokens``; given, the pool holds its frames' vision
+    tokens (ours: the policy is frozen in stage C, so its vision backbone runs once per pooled frame instead of
+    once per draw — 16 % of a tiny stage C step, and 5 % in the pixel preprocessing) and batches carry
+    ``vision`` in place of ``images``."""
     pool = None
     if objective != "align" and cfg.stage_b_pool > 0:
         # (ours) the stage-B frame pool for stage C too: a fixed set of training samples rendered once (64 at a
@@ -293,6 +318,9 @@ def _stage_c_batch_fn(cfg, objective: str, sampler, frames):
         pool = dict(idx=pidx, images=np.concatenate([np.asarray(frames(pa["qpos"][i:i + 64], pa["mocap_pos"][i:i + 64]))
                                                      for i in range(0, len(pidx), 64)]),
                     **{n: pa[n] for n in _POOL_ARRAYS})
+        if vision is not None and (v := _pool_vision(vision, pool["images"])) is not None:
+            pool["vision"] = v
+            del pool["images"]
 
     def train_batch(step):
         if pool is None:
@@ -300,7 +328,10 @@ def _stage_c_batch_fn(cfg, objective: str, sampler, frames):
         k = np.random.default_rng([1, int(step)]).integers(0, len(pool["idx"]), cfg.stage_c_batch)
         b = {n: pool[n][k] for n in _POOL_ARRAYS}
         b.update(sampler.tokens(pool["idx"][k]))
-        b["images"] = pool["images"][k]
+        if "vision" in pool:
+            b["vision"] = pool["vision"][k]
+        else:
+            b["images"] = pool["images"][k]
         return b
 
     if cfg.stage_c_unit_dropout == 0 and cfg.stage_c_unit_swap == 0:
