@@ -346,7 +346,7 @@ def test_stage_c_pool_holds_vision_tokens_in_place_of_frames(debug_stores, monke
             np.testing.assert_array_equal(c["vision"].numpy(), vision(p["images"]).numpy())
             for k in set(p) - {"images"}:
                 np.testing.assert_array_equal(np.asarray(c[k]), np.asarray(p[k]), err_msg=k)
-        assert calls[:n_calls] and sum(calls[:n_calls]) <= 16 + 64  # the pool's frames once (+ the sizing head)
+        assert calls[:n_calls] and sum(calls[:n_calls]) == 16 + 1  # the pool's frames once (+ one to size them)
         monkeypatch.setattr(encoder_stage, "VISION_POOL_BYTES", 16 * 4 * 3 * 4 - 1)
         over = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, frames, vision)
         assert "images" in over(0) and "vision" not in over(0)

@@ -290,10 +290,9 @@ VISION_POOL_BYTES = 2 << 30
 
 def _pool_vision(vision, images: np.ndarray):
     """The frozen policy's vision tokens of the pool's images, or None where they would exceed
-    :data:`VISION_POOL_BYTES` (sized from the first 64)."""
-    head = vision(images[:64])
-    per = head.element_size() * head[0].numel() if len(head) else 0
-    if per * len(images) > VISION_POOL_BYTES:
+    :data:`VISION_POOL_BYTES` (sized from the first image's)."""
+    one = vision(images[:1])
+    if len(one) and one.element_size() * one[0].numel() * len(images) > VISION_POOL_BYTES:
         return None
     return vision(images)
 
@@ -304,8 +303,8 @@ def _stage_c_batch_fn(cfg, objective: str, sampler, frames, vision=None):
     ``cfg.stage_c_unit_dropout`` / ``cfg.stage_c_unit_swap`` are set (validation batches never are).
     vision(images) -> tokens: the frozen policy's ``vision_tokens``; given, the pool holds its frames' vision
     tokens (ours: the policy is frozen in stage C, so its vision backbone runs once per pooled frame instead of
-    once per draw — 16 % of a tiny stage C step, and 5 % in the pixel preprocessing) and batches carry
-    ``vision`` in place of ``images``."""
+    once per draw — ≈ 10 ms of a ≈ 105 ms tiny stage-C step, ``benchmarks/stage_c_vision_ab.py``) and batches
+    carry ``vision`` in place of ``images``."""
     pool = None
     if objective != "align" and cfg.stage_b_pool > 0:
         # (ours) the stage-B frame pool for stage C too: a fixed set of training samples rendered once (64 at a
