@@ -158,10 +158,15 @@ def _datasets_in_parallel(preset: str, data: Path, out: Path, datasets: list[str
             r, w = os.pipe()
             spec = dict(job=job, preset=preset, data=str(data), ds=ds, out=str(out / ds), baselines=list(baselines),
                         progress=progress, fd=w, parent=os.getpid())
-            with open(out / ds / "quickstart.log", "wb") as log:
-                procs[ds] = subprocess.Popen([sys.executable, "-m", "brainvla_jax.pipeline", json.dumps(spec)],
-                                             stdout=log, stderr=subprocess.STDOUT, pass_fds=(w,), env=env)
-            os.close(w)
+            try:
+                with open(out / ds / "quickstart.log", "wb") as log:
+                    procs[ds] = subprocess.Popen([sys.executable, "-m", "brainvla_jax.pipeline", json.dumps(spec)],
+                                                 stdout=log, stderr=subprocess.STDOUT, pass_fds=(w,), env=env)
+            except BaseException:  # no child to hand the pipe to: close both ends (the others close below)
+                os.close(r)
+                raise
+            finally:
+                os.close(w)
             sel.register(os.fdopen(r, "r"), selectors.EVENT_READ, ds)
         while sel.get_map():
             for key, _ in sel.select(timeout=5.0):

@@ -129,3 +129,26 @@ def test_children_do_not_outlive_a_killed_parent(tmp_path):
             break
         time.sleep(0.1)
     assert not any(_alive(p) for p in pids), "a child outlived its killed parent"
+
+
+def test_a_child_that_cannot_start_leaks_no_pipe_and_stops_the_started_one(tmp_path, monkeypatch):
+    """Popen failing for the second dataset: the error reaches the caller, the first child is stopped, and no
+    pipe end of either dataset stays open in this process."""
+    import subprocess
+
+    real = subprocess.Popen
+    started = []
+
+    def popen(args, **kw):
+        if started:
+            raise OSError("planted: cannot start the second child")
+        started.append(real(args, **kw))
+        return started[-1]
+
+    monkeypatch.setattr(subprocess, "Popen", popen)
+    before = set(os.listdir("/proc/self/fd"))
+    with pytest.raises(OSError, match="planted"):
+        _run(tmp_path, "sleeping_job")
+    assert started and started[0].poll() is not None  # the started child was stopped
+    leaked = {f for f in set(os.listdir("/proc/self/fd")) - before if os.path.exists(f"/proc/self/fd/{f}")}
+    assert not [os.readlink(f"/proc/self/fd/{f}") for f in leaked if "pipe" in os.readlink(f"/proc/self/fd/{f}")]
