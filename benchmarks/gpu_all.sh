@@ -23,8 +23,9 @@ f vlacg ${T_VLACG:-140} python3 benchmarks/vla_bench.py --cuda-graphs --batches 
 f vlacomp ${T_VLACOMP:-200} python3 benchmarks/vla_bench.py --compile --batches ${VLACOMP_BATCHES:-32} --no-train --out "$R/vla_compile.json"
 # the vmapped sweep's XLA:GPU compilation with the autotuner off / with cuBLAS instead of Triton GEMMs (issue 14:
 # the K = 4 stacked program compiled for 96 s on the H100 against 9 s at K = 1); sequential arm timed on one cell
-f sweep_noat ${T_SWEEP_NOAT:-150} env XLA_FLAGS=--xla_gpu_autotune_level=0 python3 benchmarks/sweep_bench.py --ks ${SWEEPX_KS:-4,16} --steps ${SWEEP_STEPS:-30} --seq-cells 1 --store .whl/bench_m2.h5 --json "$R/sweep_noat.json"
-f sweep_cublas ${T_SWEEP_CUBLAS:-150} env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python3 benchmarks/sweep_bench.py --ks ${SWEEPX_KS:-4,16} --steps ${SWEEP_STEPS:-30} --seq-cells 1 --store .whl/bench_m2.h5 --json "$R/sweep_cublas.json"
+sweepx() { f "$1" "$2" env XLA_FLAGS="$3" python3 benchmarks/sweep_bench.py --ks ${SWEEPX_KS:-4,16} --steps ${SWEEP_STEPS:-30} --seq-cells 1 --store .whl/bench_m2.h5 --json "$R/$1.json"; }
+sweepx sweep_noat ${T_SWEEP_NOAT:-150} --xla_gpu_autotune_level=0
+sweepx sweep_cublas ${T_SWEEP_CUBLAS:-150} --xla_gpu_enable_triton_gemm=false
 f sweepprobe ${T_SWEEPPROBE:-190} env XLA_FLAGS=--xla_gpu_print_compilation_stats TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=gpu_compiler=2,nvptx_compiler=2 python3 benchmarks/sweep_compile_probe.py --ks ${PROBE_KS:-1,4} --store .whl/bench_m2.h5 --json "$R/sweep_probe.json"
 f vlacgc ${T_VLACGC:-250} python3 benchmarks/vla_bench.py --compile --cuda-graphs --batches ${VLACGC_BATCHES:-1,32} --no-train --out "$R/vla_compile_cg.json"
 f sweep ${T_SWEEP:-60} python3 benchmarks/sweep_bench.py --ks ${SWEEP_KS:-1,4,8} --steps ${SWEEP_STEPS:-30} ${SWEEP_ARGS} --store .whl/bench_m2.h5 --json "$R/sweep.json"

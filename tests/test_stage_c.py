@@ -257,6 +257,11 @@ def test_stage_c_init_from_starts_from_the_given_encoder(debug_stores, debug_pol
                               progress=False, init_from=tmp_path / "nothing")
 
 
+def _naming_frames(qpos, mocap):
+    """A frame that names its sample: its qpos, broadcast (the pool tests' stand-in renderer)."""
+    return np.broadcast_to(np.asarray(qpos, np.float32)[:, None, None, :1], (len(qpos), 2, 2, 3)).copy()
+
+
 def test_stage_c_pool_batches_are_the_pool_samples_without_reading_the_store_per_step(debug_stores, monkeypatch):
     """With a frame pool (the tiny presets), a step's batch is its pool samples' own pose, chunk, instruction id,
     spike tokens and frame — the same batch as reading those arrays from the store at each step — and the steps
@@ -266,19 +271,16 @@ def test_stage_c_pool_batches_are_the_pool_samples_without_reading_the_store_per
 
     cfg = dataclasses.replace(get_pipeline("debug-d2"), stage_b_pool=16)
 
-    def frames(qpos, mocap):  # a frame that names its sample: its qpos, broadcast
-        return np.broadcast_to(np.asarray(qpos, np.float32)[:, None, None, :1], (len(qpos), 2, 2, 3)).copy()
-
     with EpisodeStore(debug_stores["m2"]) as s:
         sampler = StoreSampler(s, "train", cfg.stage_c_batch, seed=0)
-        batch = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, frames)
+        batch = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, _naming_frames)
         pidx = np.sort(np.random.default_rng([1, 54321]).choice(len(sampler), 16, replace=False))
         expected = []
         for step in range(4):  # the reference: the step's pool samples, read from the store now
             idx = pidx[np.random.default_rng([1, step]).integers(0, 16, cfg.stage_c_batch)]
             e = sampler.arrays(idx, ("pose", "chunk", "instruction_id", "qpos", "mocap_pos"))
             e.update(sampler.tokens(idx))
-            e["images"] = frames(e.pop("qpos"), e.pop("mocap_pos"))
+            e["images"] = _naming_frames(e.pop("qpos"), e.pop("mocap_pos"))
             expected.append(e)
         reads = []
         real_bins = s.bins
@@ -326,9 +328,6 @@ def test_stage_c_pool_holds_vision_tokens_in_place_of_frames(debug_stores, monke
 
     cfg = dataclasses.replace(get_pipeline("debug-d2"), stage_b_pool=16)
 
-    def frames(qpos, mocap):  # a frame that names its sample: its qpos, broadcast
-        return np.broadcast_to(np.asarray(qpos, np.float32)[:, None, None, :1], (len(qpos), 2, 2, 3)).copy()
-
     calls = []
 
     def vision(images):  # tokens that name their frame
@@ -337,8 +336,8 @@ def test_stage_c_pool_holds_vision_tokens_in_place_of_frames(debug_stores, monke
 
     with EpisodeStore(debug_stores["m2"]) as s:
         sampler = StoreSampler(s, "train", cfg.stage_c_batch, seed=0)
-        plain = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, frames)
-        cached = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, frames, vision)
+        plain = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, _naming_frames)
+        cached = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, _naming_frames, vision)
         n_calls = len(calls)
         for step in range(3):
             p, c = plain(step), cached(step)
@@ -348,7 +347,7 @@ def test_stage_c_pool_holds_vision_tokens_in_place_of_frames(debug_stores, monke
                 np.testing.assert_array_equal(np.asarray(c[k]), np.asarray(p[k]), err_msg=k)
         assert calls[:n_calls] and sum(calls[:n_calls]) == 16 + 1  # the pool's frames once (+ one to size them)
         monkeypatch.setattr(encoder_stage, "VISION_POOL_BYTES", 16 * 4 * 3 * 4 - 1)
-        over = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, frames, vision)
+        over = encoder_stage._stage_c_batch_fn(cfg, "both", sampler, _naming_frames, vision)
         assert "images" in over(0) and "vision" not in over(0)
 
 
