@@ -138,3 +138,28 @@ def test_bins_gathers_the_stored_values_in_any_order_from_memory_or_file(debug_s
         assert s.bins(rows[:0], names)["chunk"].shape == (0, *whole["chunk"].shape[1:])
     per_name = {n: reads.count(f"bins/{n}") for n in names}
     assert set(per_name.values()) == ({1} if in_memory else {4}), per_name
+
+
+def test_build_warns_with_the_share_of_movement_the_action_bounds_clip(tmp_path, debug_stores, monkeypatch):
+    """`brainvla build` reports, per action dimension, how much of the training split's summed |velocity| the
+    q01/q99 bounds clip away (the tiny D1's ty / tz lose about half: docs/method.md). With the limit at 0 every
+    moving dimension is named, with the store's own numbers."""
+    import re
+    import warnings
+
+    from brainvla_jax import datasets
+    from brainvla_jax.data import normalize
+    from brainvla_jax.stages import build
+
+    monkeypatch.setattr(normalize, "CLIP_WARN_FRACTION", 0.0)
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        out = build.build_store(debug_stores["data"], "h1", tmp_path / "h1.h5", progress=False)
+    msgs = [str(w.message) for w in rec if "action bounds clip away" in str(w.message)]
+    assert len(msgs) == 1, [str(w.message) for w in rec]
+    with EpisodeStore(out) as s:
+        a = np.concatenate([s.episode(int(k))["action"] for k in s.episode_ids("train")])
+        frac = normalize.clipped_movement(a, s.stats["action"])
+    named = dict(re.findall(r"(\w+) (\d+) %", msgs[0].split("(limit")[0]))
+    want = {n: f"{100 * f:.0f}" for n, f in zip(datasets.H1.dim_labels, frac) if f > 0}
+    assert named == want and len(want) >= 4

@@ -103,3 +103,34 @@ def test_save_load_roundtrip_and_validation(tmp_path):
     (tmp_path / "y.json").write_text(json.dumps({"d": broken}))
     with pytest.raises(ValueError, match=r"missing keys \['num_trajectories'\]"):
         load_statistics(tmp_path / "y.json")
+
+
+def test_clipped_movement_is_the_share_of_summed_velocity_the_bounds_cut():
+    from brainvla_jax.data.normalize import clipped_movement
+
+    rare = np.r_[np.zeros(995), np.ones(5)]  # moves in 0.5 % of the transitions: q99 = 0 cuts all of it
+    ramp = np.delete(np.linspace(-1, 1, 1001), 500)  # 1,000 symmetric rows: the bounds cut only the outer tails
+    x = np.stack([rare, ramp, np.zeros(1000)], 1)
+    st = compute_statistics(x, np.zeros((1000, 1)), num_trajectories=1)["action"]
+    lo, hi = np.asarray(st["q01"]), np.asarray(st["q99"])
+    want_ramp = (np.abs(x[:, 1] - np.clip(x[:, 1], lo[1], hi[1])).sum()) / np.abs(x[:, 1]).sum()
+    got = clipped_movement(x, st)
+    np.testing.assert_allclose(got, [1.0, want_ramp, 0.0], atol=1e-12)
+    assert 1e-4 < got[1] < 2e-3  # a dense movement loses only its extreme tails
+
+
+def test_warn_clipped_movement_names_the_dimensions_over_the_limit():
+    from brainvla_jax.data.normalize import warn_clipped_movement
+
+    rng = np.random.default_rng(0)
+    x = np.stack([np.r_[np.zeros(990), np.full(10, 0.5)], rng.normal(0, 1, 1000)], 1)
+    st = compute_statistics(x, np.zeros((1000, 1)), num_trajectories=1)
+    with pytest.warns(UserWarning, match=r"build h1: .*clip away ty 99 % of") as rec:
+        warn_clipped_movement(x, st, "build h1", names=("ty", "roll"))
+    assert "roll" not in str(rec[0].message)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        frac = warn_clipped_movement(x[:, 1:], st | {"action": {k: v[1:] for k, v in st["action"].items()}}, "m")
+    assert frac[0] < 0.05

@@ -131,6 +131,39 @@ def compute_statistics(actions, proprio, num_trajectories: int) -> dict:
     }
 
 
+def clipped_movement(x, entry: Mapping) -> np.ndarray:
+    """Per dimension, the fraction of ``Σ|x|`` that ``bounds_q99`` clips away: ``Σ|x − clip(x, q01, q99)| / Σ|x|``
+    (0 where a dimension never moves). A velocity that moves in fewer than ~1 % of its transitions (a rare reach,
+    then holds) gets q01/q99 bounds near 0, and its movement is clipped from every training target."""
+    x = np.asarray(x, np.float64)
+    lo, hi = np.asarray(entry["q01"], np.float64), np.asarray(entry["q99"], np.float64)
+    lost = np.abs(x - np.clip(x, lo, hi)).sum(0)
+    total = np.abs(x).sum(0)
+    return np.where(total > 0, lost / np.where(total > 0, total, 1.0), 0.0)
+
+
+#: :func:`clipped_movement` above which ``brainvla build`` warns (ours)
+CLIP_WARN_FRACTION = 0.10
+
+
+def warn_clipped_movement(actions, stats: Mapping, name: str, names=None, limit: float | None = None) -> np.ndarray:
+    """Warn (UserWarning) naming every action dimension that loses more than ``limit`` (default
+    :data:`CLIP_WARN_FRACTION`) of its summed |velocity| to the q01/q99 bounds; returns the per-dimension fractions."""
+    import warnings
+
+    limit = CLIP_WARN_FRACTION if limit is None else float(limit)
+    frac = clipped_movement(actions, stats["action"])
+    bad = np.nonzero(frac > limit)[0]
+    if len(bad):
+        label = [str(names[j]) if names is not None else f"dim {j}" for j in bad]
+        lost = ", ".join(f"{n} {100 * frac[j]:.0f} %" for n, j in zip(label, bad))
+        warnings.warn(f"{name}: the q01/q99 action bounds clip away {lost} of the summed |velocity| of the "
+                      f"training transitions (limit {100 * limit:.0f} %): those dimensions move in too few "
+                      "transitions for the 1st/99th percentiles to cover their movements, so stage B's normalised "
+                      "targets lose them and no policy trained on them can reproduce them.", stacklevel=2)
+    return frac
+
+
 def validate_statistics(stats: Mapping[str, Any], name: str = "statistics", action_dim=None, proprio_dim=None) -> None:
     """Raise a ValueError (expected / found) if ``stats`` does not follow the schema."""
     if not isinstance(stats, Mapping):

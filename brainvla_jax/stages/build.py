@@ -195,9 +195,12 @@ def _write_with_statistics(out: Path, *, dataset, n_units, pose_map, sessions, e
     if not tr:
         raise ValueError("build: the training recordings produced no episodes (no trials with ≥ 2 bins and "
                          "finite kinematics)")
-    stats = normalize.compute_statistics(np.concatenate([e["action"] for e in tr]),
-                                         np.concatenate([e["pose"] for e in tr]), num_trajectories=len(tr))
+    actions = np.concatenate([e["action"] for e in tr])
+    stats = normalize.compute_statistics(actions, np.concatenate([e["pose"] for e in tr]), num_trajectories=len(tr))
     name = f"brainvla_{dataset}"
+    spec = datasets.get_dataset(dataset)
+    normalize.warn_clipped_movement(actions, stats, f"build {dataset}",
+                                    names=spec.dim_labels if len(spec.dim_labels) == actions.shape[1] else None)
     normalize.validate_statistics(stats, name=name)
     stats_path = out.with_name("dataset_statistics.json")
     entry = json.loads(json.dumps(stats, default=lambda o: np.asarray(o).tolist()))
