@@ -83,6 +83,8 @@ class PipelineConfig:
     # the patch tokens regresses the scene state beside the action loss, so that a random tiny ViT learns
     # spatial features (without it the tiny policies ignored their frames); 0 = the paper (pretrained vision)
     stage_b_vision_probe: float = 0.0
+    # "constant" (the paper, OFT) or "cosine" (ours): vla_bridge.train.StageBConfig.lr_schedule
+    stage_b_lr_schedule: Literal["constant", "cosine"] = "constant"
     stage_c_steps: int = 1000
     stage_c_batch: int = 32
     stage_c_lr: float = 1e-4
@@ -134,6 +136,9 @@ class PipelineConfig:
                              f"got {self.dataset!r}")
         if self.stage_b_loss not in ("l1", "mse"):
             raise ValueError(f"PipelineConfig.stage_b_loss must be 'l1' or 'mse', got {self.stage_b_loss!r}")
+        if self.stage_b_lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"PipelineConfig.stage_b_lr_schedule must be 'constant' or 'cosine', got "
+                             f"{self.stage_b_lr_schedule!r}")
         if self.stage_b_backbone not in ("lora", "full"):
             raise ValueError(f"PipelineConfig.stage_b_backbone must be 'lora' or 'full', got {self.stage_b_backbone!r}")
         if self.baseline_norm not in ("train", "calibration", "session"):
@@ -176,20 +181,24 @@ _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2,
 # (ours): stage B trains the whole tiny backbone with validation early stopping and the vision probe; POYO gets a
 # step budget; stage C stops after 8 evaluations without improvement (its 4-batch monitor is noisy: patience 4
 # stopped the D2 encoder before its loss fell, in two runs; docs/method.md, session 8).
-_TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=8,
+# Stage B: batch 32 under a cosine learning rate (session 11's grid, docs/method.md "Stage B's recipe"): at batch 8
+# the policy under-fitted (teacher-forced train R² 0.25 after 1,500 steps) and batch 32 costs ~2x the time per step
+# for 4x the samples on 2 cores.
+_TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=32,
                        stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
-                       stage_b_loss="mse", stage_b_pool=4096, stage_b_vision_probe=1.0,
+                       stage_b_loss="mse", stage_b_pool=4096, stage_b_vision_probe=1.0, stage_b_lr_schedule="cosine",
                        stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=8,
                        ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                        max_test_episodes=24, render_size=128, obs_size=112,
                        baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100,
                        binned_baseline_epochs=30)
 # (ours) "small": the tiny architecture, data and every other budget, with the stage-B data and steps the tiny
-# oracle needed (docs/method.md, "Every training sample, rendered once"): every training sample is rendered once into the pool
-# (stage_b_pool >= the training set; the tiny stores hold 11k / 13k) instead of a 4,096-sample subset the
-# policy over-fits, and up to 5,000 steps under the same validation early stopping (patience 8). Stage C draws
-# its frames from the same larger pool. Longer than the 15-min quickstart; `brainvla quickstart --preset small`.
-_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=5000, stage_b_pool=1 << 16)
+# oracle needed (docs/method.md, "Every training sample, rendered once" and "Stage B's recipe"): every training
+# sample is rendered once into the pool (stage_b_pool >= the training set; the tiny stores hold 11k / 13k) instead
+# of a 4,096-sample subset the policy over-fits, and 3,000 steps of the cosine schedule under the same validation
+# early stopping (patience 8). Stage C draws its frames from the same larger pool. Longer than the tiny
+# quickstart; `brainvla quickstart --preset small`.
+_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=3000, stage_b_pool=1 << 16)
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 

@@ -296,3 +296,43 @@ def test_stage_b_keeps_the_newest_checkpoints_and_the_best(tmp_path, tok):
     assert steps(tmp_path / "all") == [1, 2, 3, 4, 5, 6]
     with pytest.raises(ValueError, match="keep_checkpoints"):
         StageBConfig(keep_checkpoints=0)
+
+
+def test_stage_b_cosine_schedule_sets_the_lr_of_every_step_and_resumes_exactly(tmp_path, tok):
+    """lr_schedule="cosine": step s trains at lr·(0.1 + 0.45 (1 + cos(π s / (steps − 1)))) — logged, used by
+    the optimizer (the run differs from a constant-lr one) and continued exactly by a resume after a stop."""
+    import math
+
+    from vla_bridge.train import stage_b_lr
+
+    cfg = StageBConfig(steps=6, batch_size=2, save_every=3, log_every=1, lr=1e-3, augment=False,
+                       lr_schedule="cosine")
+    want = [1e-3 * (0.1 + 0.45 * (1 + math.cos(math.pi * s / 5))) for s in range(6)]
+    assert [stage_b_lr(cfg, s) for s in range(6)] == pytest.approx(want, rel=1e-12)
+    assert want[0] == pytest.approx(1e-3) and want[-1] == pytest.approx(1e-4)
+
+    class Stop(Exception):
+        pass
+
+    def run(d, c, resume=False, stop_at=None):
+        def batches(s):
+            if stop_at is not None and s >= stop_at:
+                raise Stop
+            return fixed_batch(s)
+
+        m = build_policy(get_config("tiny-d2"), seed=5)
+        train_stage_b(m, tok, batches, STATS, d, c, resume=resume, progress=False)
+        return _trainables(m)
+
+    cos = run(tmp_path / "cos", cfg)
+    rows = list(csv.DictReader(open(tmp_path / "cos" / "log.csv")))
+    assert [float(r["lr"]) for r in rows] == pytest.approx(want, rel=1e-5)
+    const = run(tmp_path / "const", StageBConfig(**{**cfg.__dict__, "lr_schedule": "constant"}))
+    assert any(not torch.equal(cos[n], const[n]) for n in cos)
+    with pytest.raises(Stop):
+        run(tmp_path / "b", cfg, stop_at=4)
+    resumed = run(tmp_path / "b", cfg, resume=True)
+    for n in cos:
+        torch.testing.assert_close(resumed[n], cos[n], rtol=0, atol=0, msg=n)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        StageBConfig(lr_schedule="linear")

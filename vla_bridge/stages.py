@@ -66,7 +66,7 @@ def validation_action_l1(policy: TorchVLAPolicy, images, proprio, actions, laten
     with torch.no_grad():
         pred = policy.predict(images, np.asarray(proprio, np.float32), latents=latents, vision=vision)
     an = policy.normalize_actions(np.asarray(actions, np.float32))
-    pn = policy.normalize_actions(np.asarray(pred, np.float32))
+    pn = policy.normalize_actions(pred.float())  # a torch tensor on the policy's device (np.asarray fails on CUDA)
     return float((pn - an).abs().mean())
 
 

@@ -88,6 +88,9 @@ class StageBConfig:
     # them changed no prediction; docs/method.md, "the tiny policies ignored their frames"); the paper's pretrained
     # SigLIP/DINOv2 features carry this spatial information. 0 = the paper's recipe (no probe).
     vision_probe: float = 0.0
+    # "constant": OFT's constant learning rate (the paper). "cosine" (ours, tiny presets): cosine decay from ``lr``
+    # to 0.1·lr over ``steps`` — a function of the step alone, so a resumed run continues it exactly
+    lr_schedule: Literal["constant", "cosine"] = "constant"
 
     def __post_init__(self):
         for k in ("steps", "batch_size", "save_every", "log_every"):
@@ -103,6 +106,8 @@ class StageBConfig:
             raise ValueError(f"StageBConfig.loss must be 'l1' or 'mse', got {self.loss!r}.")
         if self.image_crop not in ("random", "none"):
             raise ValueError(f"StageBConfig.image_crop must be 'random' or 'none', got {self.image_crop!r}.")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"StageBConfig.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}.")
         if not (math.isfinite(self.vision_probe) and self.vision_probe >= 0):
             raise ValueError(f"StageBConfig.vision_probe must be a finite weight >= 0, got {self.vision_probe!r}.")
 
@@ -230,6 +235,14 @@ class _Trainer:
         self.new_optimizer()
 
 
+def stage_b_lr(cfg: StageBConfig, s: int) -> float:
+    """The learning rate of step ``s`` (0-based) under ``cfg.lr_schedule``."""
+    if cfg.lr_schedule == "constant":
+        return float(cfg.lr)
+    frac = min(max(s / max(cfg.steps - 1, 1), 0.0), 1.0)
+    return float(cfg.lr) * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
 def _stage_b_step(tokenizer, act_norm, prop_norm, history: list):
     """The loop's step for stage B: one AdamW step of the torch policy on ``batch`` (host-side)."""
 
@@ -247,6 +260,8 @@ def _stage_b_step(tokenizer, act_norm, prop_norm, history: list):
                                      "actions/proprio?) or lower the learning rate.")
         tr.opt.zero_grad(set_to_none=True)
         loss.backward()
+        for g in tr.opt.param_groups:
+            g["lr"] = stage_b_lr(cfg, s)
         tr.opt.step()
         tr.loss = parts["action"]  # the logged loss stays the action loss, with or without a probe
         tr.probe_loss = parts.get("probe", float("nan"))
@@ -283,7 +298,7 @@ def _log_row(cfg: StageBConfig):
 
     def row(r: dict) -> dict:
         dt, t_last[0] = time.time() - t_last[0], time.time()
-        return {"step": r["step"], "loss": f"{r['loss']:.6f}", "lr": cfg.lr, "seconds": f"{dt:.3f}",
+        return {"step": r["step"], "loss": f"{r['loss']:.6f}", "lr": f"{stage_b_lr(cfg, r['step'] - 1):.6g}", "seconds": f"{dt:.3f}",
                 "samples_per_s": f"{cfg.log_every * r['batch'] / max(dt, 1e-9):.2f}"}
 
     return row

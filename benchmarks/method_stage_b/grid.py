@@ -1,0 +1,102 @@
+"""Stage-B recipe grid (issue 11): for each configuration, train the tiny policy on one store and score its
+closed-loop oracle (true instruction) on the test sessions; one JSON line per configuration.
+
+    python benchmarks/method_stage_b/grid.py --store runs/quickstart/h1/episodes.h5 --preset tiny-d1 \
+        --out /tmp/grid "b32:stage_b_batch=32,stage_b_steps=900" "b32cos:stage_b_batch=32,stage_b_lr_schedule=cosine"
+
+Each configuration is ``name:field=value,...`` over :class:`brainvla_jax.config.PipelineConfig` fields.
+``--fp32`` keeps stage B in float32 on a GPU (the CPU's arithmetic; the product uses bf16 autocast on CUDA).
+Writes ``OUT/<name>/{policy,rollout_oracle}`` and appends to ``OUT/results.jsonl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+
+def _value(cur, v: str):
+    if isinstance(cur, bool):
+        return v.lower() in ("1", "true", "yes")
+    if isinstance(cur, str):
+        return v
+    if isinstance(cur, int):
+        return int(float(v))
+    return float(v)
+
+
+def parse(spec: str, base):
+    name, _, body = spec.partition(":")
+    kw = {}
+    for item in filter(None, body.split(",")):
+        k, v = item.split("=")
+        kw[k] = _value(getattr(base, k), v)
+    return name, dataclasses.replace(base, **kw), kw
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--preset", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--fp32", action="store_true")
+    ap.add_argument("--stage-c", action="store_true",
+                    help="then stage C (both objectives), BrainVLA's causal rollout and the instruction retrieval")
+    ap.add_argument("configs", nargs="+")
+    a = ap.parse_args(argv)
+
+    from brainvla_jax.config import get_pipeline
+    from brainvla_jax.stages import policy, rollout
+
+    if a.fp32:
+        import vla_bridge.train as vt
+
+        orig = vt.StageBConfig.__post_init__
+
+        def fp32(self):
+            object.__setattr__(self, "bf16", False)
+            orig(self)
+
+        vt.StageBConfig.__post_init__ = fp32
+    base = get_pipeline(a.preset)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for spec in a.configs:
+        name, cfg, kw = parse(spec, base)
+        d = out / name
+        t0 = time.time()
+        res = policy.train_policy(cfg, a.store, d / "policy", progress=False)
+        t1 = time.time()
+        rollout.rollout_report(cfg, a.store, d / "policy", None, d / "rollout_oracle", split="test", videos=0,
+                               progress=False)
+        r = json.loads((d / "rollout_oracle" / "rollout_full.json").read_text())
+        r = r[0] if isinstance(r, list) else r
+        row = dict(name=name, preset=a.preset, overrides=kw, stage_b_s=round(t1 - t0, 1),
+                   rollout_s=round(time.time() - t1, 1), best_step=res.get("best_step"), last_step=res.get("step"),
+                   best_val=min((e.get("val_loss", float("inf")) for e in res.get("evals", []) or []), default=None),
+                   r2=round(r["r2_mean"], 4), sr=round(r["sr_mean"], 4),
+                   per_dim_r2=[round(x, 3) for x in r["per_dim_r2"]],
+                   per_task_sr={k: round(v["pooled"], 3) for k, v in r["per_task_sr"].items()}
+                   if isinstance(r.get("per_task_sr"), dict) else None)
+        if a.stage_c:
+            from brainvla_jax.stages import encoder
+
+            t2 = time.time()
+            encoder.stage_c(cfg, a.store, d / "encoder", d / "policy", objective="both", progress=False)
+            t3 = time.time()
+            bv = rollout.rollout_report(cfg, a.store, d / "policy", d / "encoder", d / "rollout", split="test",
+                                        modality="full", videos=0, progress=False)[0]
+            ret = {sp: encoder.instruction_retrieval(cfg, a.store, d / "encoder", d / "policy", split=sp)
+                   for sp in ("test", "train")}
+            row.update(stage_c_s=round(t3 - t2, 1), brainvla_r2=round(bv["r2_mean"], 4),
+                       brainvla_sr=round(bv["sr_mean"], 4), retrieval=ret)
+        print(json.dumps(row), flush=True)
+        with open(out / "results.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()
