@@ -182,8 +182,8 @@ _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2,
 # step budget; stage C stops after 8 evaluations without improvement (its 4-batch monitor is noisy: patience 4
 # stopped the D2 encoder before its loss fell, in two runs; docs/method.md, session 8).
 # Stage B: batch 32 under a cosine learning rate (session 11's grid, docs/method.md "Stage B's recipe"): at batch 8
-# the policy under-fitted (teacher-forced train R² 0.25 after 1,500 steps) and batch 32 costs ~2x the time per step
-# for 4x the samples on 2 cores.
+# the policy under-fitted (teacher-forced train R² 0.25 after 1,500 steps); on 2 cores batch 32 trains 1.2x (inside
+# the quickstart) to 2.2x (a short run alone) as many samples per second as batch 8 did in the quickstart.
 _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=32,
                        stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
                        stage_b_loss="mse", stage_b_pool=4096, stage_b_vision_probe=1.0, stage_b_lr_schedule="cosine",

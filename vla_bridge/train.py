@@ -298,8 +298,8 @@ def _log_row(cfg: StageBConfig):
 
     def row(r: dict) -> dict:
         dt, t_last[0] = time.time() - t_last[0], time.time()
-        return {"step": r["step"], "loss": f"{r['loss']:.6f}", "lr": f"{stage_b_lr(cfg, r['step'] - 1):.6g}", "seconds": f"{dt:.3f}",
-                "samples_per_s": f"{cfg.log_every * r['batch'] / max(dt, 1e-9):.2f}"}
+        return {"step": r["step"], "loss": f"{r['loss']:.6f}", "lr": f"{stage_b_lr(cfg, r['step'] - 1):.6g}",
+                "seconds": f"{dt:.3f}", "samples_per_s": f"{cfg.log_every * r['batch'] / max(dt, 1e-9):.2f}"}
 
     return row
 
