@@ -262,7 +262,7 @@ def sweep(spec: Path = typer.Option(..., help="sweep spec (.toml; docs/sweeps.md
 
 @app.command()
 def quickstart(out: Path = typer.Option(Path("runs/quickstart"), help="output folder"),
-               preset: str = typer.Option("tiny", help="tiny (D1 + D2) | small (tiny with stage B on every training sample, up to 5,000 steps; longer, docs/method.md) | debug (seconds; for tests)"),
+               preset: str = typer.Option("tiny", help="tiny (D1 + D2) | small (tiny with stage B on every training sample for 3,000 steps; longer, docs/method.md) | debug (seconds; for tests)"),
                datasets: str = typer.Option("h1,m2", help="comma-separated: h1, m2"),
                baselines: str = typer.Option("default", help="Table 1 baselines: default (wiener, lstm, poyo) | "
                                              "all (+ cyclegan, ndt2, nomad, spint, ndt3: up to 1,500 steps "
