@@ -4,7 +4,8 @@ closed-loop oracle (true instruction) on the test sessions; one JSON line per co
     python benchmarks/method_stage_b/grid.py --store runs/quickstart/h1/episodes.h5 --preset tiny-d1 \
         --out /tmp/grid "b32:stage_b_batch=32,stage_b_steps=900" "b32cos:stage_b_batch=32,stage_b_lr_schedule=cosine"
 
-Each configuration is ``name:field=value,...`` over :class:`brainvla_jax.config.PipelineConfig` fields.
+Each configuration is ``name:field=value,...`` over :class:`brainvla_jax.config.PipelineConfig` fields (parsed as
+``experiments/data_efficiency.py --fixed``).
 ``--fp32`` keeps stage B in float32 on a GPU (the CPU's arithmetic; the product uses bf16 autocast on CUDA).
 Writes ``OUT/<name>/{policy,rollout_oracle}`` and appends to ``OUT/results.jsonl``.
 """
@@ -18,22 +19,12 @@ import time
 from pathlib import Path
 
 
-def _value(cur, v: str):
-    if isinstance(cur, bool):
-        return v.lower() in ("1", "true", "yes")
-    if isinstance(cur, str):
-        return v
-    if isinstance(cur, int):
-        return int(float(v))
-    return float(v)
-
-
 def parse(spec: str, base):
+    """``name:field=value,...`` -> (name, the preset with those fields, the fields)."""
+    from experiments.data_efficiency import parse_fixed
+
     name, _, body = spec.partition(":")
-    kw = {}
-    for item in filter(None, body.split(",")):
-        k, v = item.split("=")
-        kw[k] = _value(getattr(base, k), v)
+    kw = parse_fixed(body)
     return name, dataclasses.replace(base, **kw), kw
 
 

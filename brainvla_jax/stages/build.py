@@ -198,9 +198,7 @@ def _write_with_statistics(out: Path, *, dataset, n_units, pose_map, sessions, e
     actions = np.concatenate([e["action"] for e in tr])
     stats = normalize.compute_statistics(actions, np.concatenate([e["pose"] for e in tr]), num_trajectories=len(tr))
     name = f"brainvla_{dataset}"
-    spec = datasets.get_dataset(dataset)
-    normalize.warn_clipped_movement(actions, stats, f"build {dataset}",
-                                    names=spec.dim_labels if len(spec.dim_labels) == actions.shape[1] else None)
+    normalize.warn_clipped_movement(actions, stats, f"build {dataset}", names=datasets.get_dataset(dataset).dim_labels)
     normalize.validate_statistics(stats, name=name)
     stats_path = out.with_name("dataset_statistics.json")
     entry = json.loads(json.dumps(stats, default=lambda o: np.asarray(o).tolist()))
