@@ -12,6 +12,11 @@ from typing import Mapping, TypeVar
 
 T = TypeVar("T")
 
+#: ``dataclasses.field(metadata=OMIT_AT_DEFAULT)`` on a config field added after runs already exist: run
+#: fingerprints (``train.rundir``) leave it out while it holds its default, so those runs keep their identity
+#: (and stay resumable)
+OMIT_AT_DEFAULT = {"fingerprint": "omit_at_default"}
+
 #: Preset names shared by the pipeline (DESIGN.md, "Presets").
 PIPELINE_PRESETS = ("debug", "debug-d2", "tiny-d1", "tiny-d2", "small-d1", "small-d2", "paper-d1", "paper-d2")
 
@@ -85,6 +90,9 @@ class PipelineConfig:
     stage_b_vision_probe: float = 0.0
     # "constant" (the paper, OFT) or "cosine" (ours): vla_bridge.train.StageBConfig.lr_schedule
     stage_b_lr_schedule: Literal["constant", "cosine"] = "constant"
+    # (ours) vla_bridge.train.StageBConfig.instruction_dropout: the share of stage-B samples trained on the empty
+    # instruction (the goal must then come from the frame); 0 = the paper
+    stage_b_instruction_dropout: float = dataclasses.field(default=0.0, metadata=OMIT_AT_DEFAULT)
     stage_c_steps: int = 1000
     stage_c_batch: int = 32
     stage_c_lr: float = 1e-4
@@ -146,6 +154,9 @@ class PipelineConfig:
                              f"{self.baseline_norm!r}")
         if self.frames not in ("rendered", "white"):
             raise ValueError(f"PipelineConfig.frames must be 'rendered' or 'white', got {self.frames!r}")
+        if not (0.0 <= self.stage_b_instruction_dropout < 1.0):
+            raise ValueError(f"PipelineConfig.stage_b_instruction_dropout must be in [0, 1), got "
+                             f"{self.stage_b_instruction_dropout}")
         if not (0.0 <= self.stage_c_unit_dropout < 1.0 and 0.0 <= self.stage_c_unit_swap <= 1.0):
             raise ValueError(f"PipelineConfig.stage_c_unit_dropout must be in [0, 1) and stage_c_unit_swap in [0, 1], "
                              f"got {self.stage_c_unit_dropout} and {self.stage_c_unit_swap} (0 turns each off)")
@@ -167,10 +178,10 @@ class PipelineConfig:
         return self.poyo_batch if self.poyo_batch is not None else min(32, self.stage_c_batch)
 
 
-def _for_d2(cfg: PipelineConfig) -> PipelineConfig:
-    """The D2 member of a preset family: the D1 preset with dataset m2 (every budget shared)."""
+def _for_d2(cfg: PipelineConfig, **recipe) -> PipelineConfig:
+    """The D2 member of a preset family: the D1 preset with dataset m2 (every budget shared) and ``recipe``."""
     name = cfg.name[:-3] + "-d2" if cfg.name.endswith("-d1") else f"{cfg.name}-d2"
-    return dataclasses.replace(cfg, name=name, dataset="m2")
+    return dataclasses.replace(cfg, name=name, dataset="m2", **recipe)
 
 
 _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2, stage_b_batch=2,
@@ -199,12 +210,19 @@ _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=15
 # early stopping (patience 8). Stage C draws its frames from the same larger pool. Longer than the tiny
 # quickstart; `brainvla quickstart --preset small`.
 _SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=3000, stage_b_pool=1 << 16)
+# (ours) D2 of the CPU presets: stage B trains half of its samples on the empty instruction (docs/method.md,
+# "Instruction dropout"). D2's frames show the trial's target markers; trained with every instruction the tiny
+# policy read the goal from the words alone (the empty instruction: SR 0.12) and BrainVLA, whose latents stand in
+# for the words, failed wherever they were wrong. With the dropout it reads the markers (empty instruction: SR
+# 0.96, oracle 0.36 / 1.00) and BrainVLA's SR rose 0.33 -> 0.63. D1 keeps every instruction: there the words name
+# the task, which its frames do not show (dropout 0.5 cut D1's oracle from 0.53 / 0.29 to 0.35 / 0.01).
+_D2_CPU = dict(stage_b_instruction_dropout=0.5)
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 
 PIPELINES: dict[str, PipelineConfig] = {
-    c.name: c for c in (_DEBUG, _for_d2(_DEBUG), _TINY, _for_d2(_TINY), _SMALL, _for_d2(_SMALL), _PAPER,
-                        _for_d2(_PAPER))
+    c.name: c for c in (_DEBUG, _for_d2(_DEBUG), _TINY, _for_d2(_TINY, **_D2_CPU), _SMALL, _for_d2(_SMALL, **_D2_CPU),
+                        _PAPER, _for_d2(_PAPER))
 }
 
 

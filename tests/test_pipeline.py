@@ -124,3 +124,29 @@ def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(de
     assert seen["synth"] == "tiny"
     with pytest.raises(ValueError, match="'tiny', 'small' or 'debug'"):
         pipeline.quickstart(tmp_path / "q2", preset="smal", progress=False)
+
+
+def test_stage_b_instruction_dropout_reaches_the_trainer_and_is_the_d2_cpu_recipe(debug_stores, tmp_path,
+                                                                               monkeypatch):
+    """PipelineConfig.stage_b_instruction_dropout is the StageBConfig that train_policy hands to stage B; the tiny
+    and small D2 presets train with 0.5 (docs/method.md "Instruction dropout"), D1 and the paper presets with 0."""
+    import vla_bridge.train as vt
+
+    class Stop(Exception):
+        pass
+
+    got = []
+
+    def spy(model, tok, batch_fn, stats, out, scfg, **kw):
+        got.append(scfg.instruction_dropout)
+        raise Stop
+
+    monkeypatch.setattr(vt, "train_stage_b", spy)
+    for p in (0.0, 0.3):
+        cfg = dataclasses.replace(get_pipeline("debug-d2"), stage_b_instruction_dropout=p)
+        with pytest.raises(Stop):
+            policy_stage.train_policy(cfg, debug_stores["m2"], tmp_path / f"p{p}", steps=1, progress=False)
+    assert got == [0.0, 0.3]
+    assert {n: get_pipeline(n).stage_b_instruction_dropout for n in ("tiny-d1", "tiny-d2", "small-d1", "small-d2",
+                                                                    "paper-d1", "paper-d2")} == {
+        "tiny-d1": 0.0, "tiny-d2": 0.5, "small-d1": 0.0, "small-d2": 0.5, "paper-d1": 0.0, "paper-d2": 0.0}

@@ -336,3 +336,64 @@ def test_stage_b_cosine_schedule_sets_the_lr_of_every_step_and_resumes_exactly(t
         torch.testing.assert_close(resumed[n], cos[n], rtol=0, atol=0, msg=n)
     with pytest.raises(ValueError, match="lr_schedule"):
         StageBConfig(lr_schedule="linear")
+
+
+def test_stage_b_instruction_dropout_trains_on_the_empty_prompt_and_keeps_old_fingerprints(tmp_path, tok,
+                                                                                          monkeypatch):
+    """instruction_dropout=p: each sample's instruction becomes "" with probability p, drawn from (seed, step) —
+    the prompts the model is trained on carry exactly those drops; at p = 0 nothing changes and the field stays out
+    of the run fingerprint (runs of earlier recipes stay resumable), while p > 0 is another run."""
+    import dataclasses
+
+    import vla_bridge.train as vt
+    from brainvla_jax.config import get_pipeline
+    from vla_bridge.oft import drop_instructions
+    from brainvla_jax.train import rundir
+
+    instr = [f"i{k}" for k in range(64)]
+    off, on = StageBConfig(), StageBConfig(instruction_dropout=0.5)
+    assert drop_instructions(instr, 0.0, 7, 3) is instr
+    a = drop_instructions(instr, 0.5, 7, 3)
+    assert a == drop_instructions(instr, 0.5, 7, 3)  # a function of (seed, step): a resume drops the same
+    assert a != drop_instructions(instr, 0.5, 7, 4) and a != drop_instructions(instr, 0.5, 8, 3)
+    assert all(x in ("", y) for x, y in zip(a, instr))
+    share = np.mean([x == "" for s in range(40) for x in drop_instructions(instr, 0.5, 7, s)])
+    assert 0.45 < share < 0.55
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="instruction_dropout"):
+            StageBConfig(instruction_dropout=bad)
+    with pytest.raises(ValueError, match="instruction_dropout"):
+        dataclasses.replace(get_pipeline("tiny-d2"), stage_b_instruction_dropout=1.0)
+    assert "instruction_dropout" not in rundir.config_without(off)
+    assert rundir.config_without(on)["instruction_dropout"] == 0.5
+    assert "stage_b_instruction_dropout" not in rundir.config_without(get_pipeline("tiny-d2"))
+
+    seen = []
+    real = vt.stage_b_batch
+
+    def spy(tokenizer, instructions, cfg):
+        seen.append(list(instructions))
+        return real(tokenizer, instructions, cfg)
+
+    monkeypatch.setattr(vt, "stage_b_batch", spy)
+
+    def batches(s):
+        b = fixed_batch(s, b=8)
+        b["instructions"] = [INSTR[0]] * 8
+        return b
+
+    cfg = StageBConfig(steps=3, batch_size=8, save_every=3, log_every=1, augment=False, instruction_dropout=0.5)
+    m = build_policy(get_config("tiny-d2"), seed=5)
+    train_stage_b(m, tok, batches, STATS, tmp_path / "p", cfg, progress=False)
+    assert seen == [drop_instructions([INSTR[0]] * 8, 0.5, cfg.seed, s) for s in range(3)]
+    assert 0 < sum(x == "" for row in seen for x in row) < 24
+    seen.clear()
+    m0 = build_policy(get_config("tiny-d2"), seed=5)
+    train_stage_b(m0, tok, batches, STATS, tmp_path / "q", dataclasses.replace(cfg, instruction_dropout=0.0),
+                  progress=False)
+    assert seen == [[INSTR[0]] * 8] * 3
+    t1, t0 = _trainables(m), _trainables(m0)
+    assert any(not torch.equal(t1[n], t0[n]) for n in t1)
+    with pytest.raises(ValueError, match="[Ff]ingerprint|another run|different"):
+        train_stage_b(build_policy(get_config("tiny-d2"), seed=5), tok, batches, STATS, tmp_path / "q",
+                      dataclasses.replace(cfg, steps=4), resume=True, progress=False)

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -123,6 +124,15 @@ class PromptBatch:
     def to(self, device) -> "PromptBatch":
         return PromptBatch(self.input_ids.to(device), self.attention_mask.to(device), self.prompt_len.to(device),
                            self.slot_start, self.all_valid)
+
+
+def drop_instructions(instructions: Sequence[str], p: float, seed: int, step: int) -> list[str]:
+    """(ours) Stage B's instruction dropout: each instruction replaced by the empty one ("": the prompt without
+    instruction words) with probability ``p``, drawn from (seed, step) so that a resumed run drops the same ones."""
+    if p <= 0:
+        return instructions
+    drop = np.random.default_rng([seed, 0x1D, step]).random(len(instructions)) < p
+    return ["" if d else x for d, x in zip(drop, instructions)]
 
 
 def build_prompt_batch(prompts: Sequence[Sequence[int]], cfg: VLAConfig, *, slot_start: int | None = None,

@@ -34,17 +34,18 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Literal, Mapping
 
 import torch
 import torch.nn.functional as F
 
+from brainvla_jax.config import OMIT_AT_DEFAULT
 from vla_bridge.checkpoint import RootWeights
 from vla_bridge.dlpack import to_torch, torch_to_jax
 from vla_bridge.oft_checkpoints import CHECKSUMS, LOOP_STATE, TRAINER_STATE, OFTCheckpoints  # noqa: F401
-from vla_bridge.oft import OFTPolicyModel, apply_lora, stage_b_batch, trainable_parameter_count
+from vla_bridge.oft import OFTPolicyModel, apply_lora, drop_instructions, stage_b_batch, trainable_parameter_count
 from vla_bridge.policy import BoundsQ99, TorchVLAPolicy, select_statistics
 from vla_bridge.prismatic import preprocess_images
 from vla_bridge.tokenizer import PromptTokenizer
@@ -91,6 +92,10 @@ class StageBConfig:
     # "constant": OFT's constant learning rate (the paper). "cosine" (ours, tiny presets): cosine decay from ``lr``
     # to 0.1·lr over ``steps`` — a function of the step alone, so a resumed run continues it exactly
     lr_schedule: Literal["constant", "cosine"] = "constant"
+    # (ours) probability that a training sample's instruction is replaced by the empty one (the prompt without
+    # instruction words), drawn per sample from (seed, step): the policy must then find the goal in its frame
+    # and proprio, as a pretrained VLA would; 0 = the paper (every sample keeps its instruction)
+    instruction_dropout: float = field(default=0.0, metadata=OMIT_AT_DEFAULT)
 
     def __post_init__(self):
         for k in ("steps", "batch_size", "save_every", "log_every"):
@@ -108,6 +113,8 @@ class StageBConfig:
             raise ValueError(f"StageBConfig.image_crop must be 'random' or 'none', got {self.image_crop!r}.")
         if self.lr_schedule not in ("constant", "cosine"):
             raise ValueError(f"StageBConfig.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}.")
+        if not (0.0 <= self.instruction_dropout < 1.0):
+            raise ValueError(f"StageBConfig.instruction_dropout must be in [0, 1), got {self.instruction_dropout!r}.")
         if not (math.isfinite(self.vision_probe) and self.vision_probe >= 0):
             raise ValueError(f"StageBConfig.vision_probe must be a finite weight >= 0, got {self.vision_probe!r}.")
 
@@ -250,6 +257,7 @@ def _stage_b_step(tokenizer, act_norm, prop_norm, history: list):
         cfg, model = tr.cfg, tr.model
         dev = next(model.parameters()).device
         images, pn, an, instr = _batch_tensors(batch, act_norm, prop_norm, dev, model.cfg)
+        instr = drop_instructions(instr, cfg.instruction_dropout, cfg.seed, s)
         state = None if tr.probe is None else to_torch(_batch_state(batch), device=dev, dtype=torch.float32)
         parts: dict = {}
         loss = stage_b_loss(model, tokenizer, images, pn, an, instr, crop=cfg.image_crop, augment=cfg.augment,
@@ -331,8 +339,8 @@ def train_stage_b(model: OFTPolicyModel, tokenizer: PromptTokenizer, batch_fn: C
 
     out = Path(out_dir)
     base = None if base_dir is None else str(Path(base_dir).resolve())
-    fp = rundir.fingerprint("stage_b", stage_b={k: v for k, v in asdict(cfg).items()
-                                                if k not in ("steps", "save_every", "log_every", "keep_checkpoints")},
+    fp = rundir.fingerprint("stage_b", stage_b=rundir.config_without(cfg, "steps", "save_every", "log_every",
+                                                                     "keep_checkpoints"),
                             model=model.cfg, base_dir=base, stats=rundir.digest(stats), dataset_key=dataset_key,
                             inputs=dict(inputs or {}))
     run = rundir.prepare_run_dir(out, fp, resume=resume, force=force, budget={"steps": cfg.steps},

@@ -7,7 +7,11 @@ closed-loop oracle (true instruction) on the test sessions; one JSON line per co
 Each configuration is ``name:field=value,...`` over :class:`brainvla_jax.config.PipelineConfig` fields (parsed as
 ``experiments/data_efficiency.py --fixed``).
 ``--fp32`` keeps stage B in float32 on a GPU (the CPU's arithmetic; the product uses bf16 autocast on CUDA).
-Writes ``OUT/<name>/{policy,rollout_oracle}`` and appends to ``OUT/results.jsonl``.
+``--stage-c`` then trains stage C on that policy, rolls BrainVLA out and measures the instruction retrieval;
+``--stage-c-variants "b32:stage_c_batch=32" "lam:lambda_align=0.1"`` (implies ``--stage-c``) does so once per
+variant — its fields over the configuration's — so one stage-B policy serves several stage-C recipes.
+Writes ``OUT/<name>/{policy,rollout_oracle}`` and appends to ``OUT/results.jsonl`` (one row per configuration, and
+with variants one more row per variant: ``name/variant``).
 """
 
 from __future__ import annotations
@@ -36,6 +40,10 @@ def main(argv=None):
     ap.add_argument("--fp32", action="store_true")
     ap.add_argument("--stage-c", action="store_true",
                     help="then stage C (both objectives), BrainVLA's causal rollout and the instruction retrieval")
+    ap.add_argument("--empty-oracle", action="store_true",
+                    help="also roll the policy out on the empty instruction (what its frame and proprio alone give)")
+    ap.add_argument("--stage-c-variants", nargs="+", default=None, metavar="NAME:FIELD=VALUE,...",
+                    help="stage-C recipes tried on each configuration's policy (implies --stage-c)")
     ap.add_argument("configs", nargs="+")
     a = ap.parse_args(argv)
 
@@ -63,8 +71,8 @@ def main(argv=None):
         t1 = time.time()
         rollout.rollout_report(cfg, a.store, d / "policy", None, d / "rollout_oracle", split="test", videos=0,
                                progress=False)
-        r = json.loads((d / "rollout_oracle" / "rollout_full.json").read_text())
-        r = r[0] if isinstance(r, list) else r
+        r = _full(d / "rollout_oracle")
+        empty = _empty_oracle(cfg, a.store, d) if a.empty_oracle else None
         row = dict(name=name, preset=a.preset, overrides=kw, stage_b_s=round(t1 - t0, 1),
                    rollout_s=round(time.time() - t1, 1), best_step=res.get("best_step"), last_step=res.get("step"),
                    best_val=min((e.get("val_loss", float("inf")) for e in res.get("evals", []) or []), default=None),
@@ -72,21 +80,63 @@ def main(argv=None):
                    per_dim_r2=[round(x, 3) for x in r["per_dim_r2"]],
                    per_task_sr={k: round(v["pooled"], 3) for k, v in r["per_task_sr"].items()}
                    if isinstance(r.get("per_task_sr"), dict) else None)
-        if a.stage_c:
-            from brainvla_jax.stages import encoder
+        if empty is not None:
+            row["empty_instruction"] = empty
+        if a.stage_c_variants:
+            _emit(out, row)  # the oracle row first: a variant that runs out of time does not lose it
+            for v in a.stage_c_variants:
+                vname, vcfg, vkw = parse(v, cfg)
+                _emit(out, dict(row, name=f"{name}/{vname}", stage_c_overrides=vkw,
+                                **_stage_c_row(vcfg, a.store, d, vname)))
+        else:
+            if a.stage_c:
+                row.update(_stage_c_row(cfg, a.store, d, ""))
+            _emit(out, row)
 
-            t2 = time.time()
-            encoder.stage_c(cfg, a.store, d / "encoder", d / "policy", objective="both", progress=False)
-            t3 = time.time()
-            bv = rollout.rollout_report(cfg, a.store, d / "policy", d / "encoder", d / "rollout", split="test",
-                                        modality="full", videos=0, progress=False)[0]
-            ret = {sp: encoder.instruction_retrieval(cfg, a.store, d / "encoder", d / "policy", split=sp)
-                   for sp in ("test", "train")}
-            row.update(stage_c_s=round(t3 - t2, 1), brainvla_r2=round(bv["r2_mean"], 4),
-                       brainvla_sr=round(bv["sr_mean"], 4), retrieval=ret)
-        print(json.dumps(row), flush=True)
-        with open(out / "results.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
+
+def _empty_oracle(cfg, store, d: Path) -> dict:
+    """The oracle rollout with every instruction replaced by the empty one (the policy's instruction table
+    patched while it runs)."""
+    import vla_bridge.policy as vp
+    from brainvla_jax.stages import rollout
+
+    table = vp._instruction_table
+    vp._instruction_table = lambda x: None if table(x) is None else tuple("" for _ in table(x))
+    try:
+        rollout.rollout_report(cfg, store, d / "policy", None, d / "rollout_empty", split="test", videos=0,
+                               progress=False)
+    finally:
+        vp._instruction_table = table
+    r = _full(d / "rollout_empty")
+    return dict(r2=round(r["r2_mean"], 4), sr=round(r["sr_mean"], 4), per_dim_r2=[round(x, 3) for x in r["per_dim_r2"]])
+
+
+def _stage_c_row(cfg, store, d: Path, vname: str) -> dict:
+    """Stage C on ``d/policy``, BrainVLA's causal test rollout and the retrieval (test and train)."""
+    from brainvla_jax.stages import encoder, rollout
+
+    sfx = f"_{vname}" if vname else ""
+    t0 = time.time()
+    encoder.stage_c(cfg, store, d / f"encoder{sfx}", d / "policy", objective="both", progress=False)
+    t1 = time.time()
+    rollout.rollout_report(cfg, store, d / "policy", d / f"encoder{sfx}", d / f"rollout{sfx}", split="test",
+                           modality="full", videos=0, progress=False)
+    bv = _full(d / f"rollout{sfx}")
+    ret = {sp: encoder.instruction_retrieval(cfg, store, d / f"encoder{sfx}", d / "policy", split=sp)
+           for sp in ("test", "train")}
+    return dict(stage_c_s=round(t1 - t0, 1), brainvla_r2=round(bv["r2_mean"], 4), brainvla_sr=round(bv["sr_mean"], 4),
+                brainvla_per_dim_r2=[round(x, 3) for x in bv["per_dim_r2"]], retrieval=ret)
+
+
+def _full(rollout_dir: Path) -> dict:
+    r = json.loads((rollout_dir / "rollout_full.json").read_text())
+    return r[0] if isinstance(r, list) else r
+
+
+def _emit(out: Path, row: dict) -> None:
+    print(json.dumps(row), flush=True)
+    with open(out / "results.jsonl", "a") as f:
+        f.write(json.dumps(row) + "\n")
 
 
 if __name__ == "__main__":

@@ -101,7 +101,7 @@ def train_policy(cfg, store_path, out, base=None, steps=None, lora=True, resume=
     scfg = StageBConfig(steps=n_steps, batch_size=cfg.stage_b_batch, lr=cfg.stage_b_lr,
                         lora=lora, full_backbone=lora and cfg.stage_b_backbone == "full", loss=cfg.stage_b_loss,
                         save_every=min(cfg.ckpt_every, n_steps), vision_probe=cfg.stage_b_vision_probe,
-                        lr_schedule=cfg.stage_b_lr_schedule,
+                        lr_schedule=cfg.stage_b_lr_schedule, instruction_dropout=cfg.stage_b_instruction_dropout,
                         bf16=dev.type == "cuda", dataset_name=f"brainvla_{store.dataset}")
     eval_fn = None
     if cfg.stage_b_eval_batches:

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from brainvla_jax import outputs
+from brainvla_jax.config import OMIT_AT_DEFAULT
 
 RUN_FILE = "run.json"
 RECORD_FILE = "record.json"
@@ -45,7 +46,9 @@ RECORD_PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy"
 
 def _jsonable(x):
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return {f.name: _jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        return {f.name: _jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)
+                if not (f.metadata.get("fingerprint") == OMIT_AT_DEFAULT["fingerprint"]
+                        and getattr(x, f.name) == f.default)}
     if isinstance(x, Mapping):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
