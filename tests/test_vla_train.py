@@ -366,7 +366,8 @@ def test_stage_b_instruction_dropout_trains_on_the_empty_prompt_and_keeps_old_fi
         dataclasses.replace(get_pipeline("tiny-d2"), stage_b_instruction_dropout=1.0)
     assert "instruction_dropout" not in rundir.config_without(off)
     assert rundir.config_without(on)["instruction_dropout"] == 0.5
-    assert "stage_b_instruction_dropout" not in rundir.config_without(get_pipeline("tiny-d2"))
+    assert "stage_b_instruction_dropout" not in rundir.config_without(get_pipeline("tiny-d1"))
+    assert rundir.config_without(get_pipeline("tiny-d2"))["stage_b_instruction_dropout"] == 0.5
 
     seen = []
     real = vt.stage_b_batch

@@ -10,6 +10,8 @@ Each configuration is ``name:field=value,...`` over :class:`brainvla_jax.config.
 ``--stage-c`` then trains stage C on that policy, rolls BrainVLA out and measures the instruction retrieval;
 ``--stage-c-variants "b32:stage_c_batch=32" "lam:lambda_align=0.1"`` (implies ``--stage-c``) does so once per
 variant — its fields over the configuration's — so one stage-B policy serves several stage-C recipes.
+``--empty-oracle`` adds the oracle rolled out on the empty instruction (``rollout_empty``: what the policy's frame
+and proprio alone give; session 12).
 Writes ``OUT/<name>/{policy,rollout_oracle}`` and appends to ``OUT/results.jsonl`` (one row per configuration, and
 with variants one more row per variant: ``name/variant``).
 """
@@ -72,9 +74,10 @@ def main(argv=None):
         rollout.rollout_report(cfg, a.store, d / "policy", None, d / "rollout_oracle", split="test", videos=0,
                                progress=False)
         r = _full(d / "rollout_oracle")
+        rollout_s = round(time.time() - t1, 1)
         empty = _empty_oracle(cfg, a.store, d) if a.empty_oracle else None
-        row = dict(name=name, preset=a.preset, overrides=kw, stage_b_s=round(t1 - t0, 1),
-                   rollout_s=round(time.time() - t1, 1), best_step=res.get("best_step"), last_step=res.get("step"),
+        row = dict(name=name, preset=a.preset, overrides=kw, stage_b_s=round(t1 - t0, 1), rollout_s=rollout_s,
+                   best_step=res.get("best_step"), last_step=res.get("step"),
                    best_val=min((e.get("val_loss", float("inf")) for e in res.get("evals", []) or []), default=None),
                    r2=round(r["r2_mean"], 4), sr=round(r["sr_mean"], 4),
                    per_dim_r2=[round(x, 3) for x in r["per_dim_r2"]],
