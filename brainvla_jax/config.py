@@ -214,8 +214,9 @@ _SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=3000, stage_b
 # "Instruction dropout"). D2's frames show the trial's target markers; trained with every instruction the tiny
 # policy read the goal from the words alone (the empty instruction: SR 0.12) and BrainVLA, whose latents stand in
 # for the words, failed wherever they were wrong. With the dropout it reads the markers (empty instruction: SR
-# 0.96, oracle 0.36 / 1.00) and BrainVLA's SR rose 0.33 -> 0.63. D1 keeps every instruction: there the words name
-# the task, which its frames do not show (dropout 0.5 cut D1's oracle from 0.53 / 0.29 to 0.35 / 0.01).
+# 0.96, oracle 0.36 / 1.00) and BrainVLA's SR rose 0.33 -> 0.62 (15 of 24 trials). D1 keeps every instruction:
+# there the words name the task, which its frames do not show (dropout 0.5 cut D1's oracle from 0.53 / 0.29 to
+# 0.35 / 0.01).
 _D2_CPU = dict(stage_b_instruction_dropout=0.5)
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
