@@ -75,16 +75,13 @@ def main(argv=None):
                                progress=False)
         r = _full(d / "rollout_oracle")
         rollout_s = round(time.time() - t1, 1)
-        empty = _empty_oracle(cfg, a.store, d) if a.empty_oracle else None
         row = dict(name=name, preset=a.preset, overrides=kw, stage_b_s=round(t1 - t0, 1), rollout_s=rollout_s,
                    best_step=res.get("best_step"), last_step=res.get("step"),
                    best_val=min((e.get("val_loss", float("inf")) for e in res.get("evals", []) or []), default=None),
-                   r2=round(r["r2_mean"], 4), sr=round(r["sr_mean"], 4),
-                   per_dim_r2=[round(x, 3) for x in r["per_dim_r2"]],
-                   per_task_sr={k: round(v["pooled"], 3) for k, v in r["per_task_sr"].items()}
+                   **_scores(r), per_task_sr={k: round(v["pooled"], 3) for k, v in r["per_task_sr"].items()}
                    if isinstance(r.get("per_task_sr"), dict) else None)
-        if empty is not None:
-            row["empty_instruction"] = empty
+        if a.empty_oracle:
+            row["empty_instruction"] = _empty_oracle(cfg, a.store, d)
         if a.stage_c_variants:
             _emit(out, row)  # the oracle row first: a variant that runs out of time does not lose it
             for v in a.stage_c_variants:
@@ -110,8 +107,7 @@ def _empty_oracle(cfg, store, d: Path) -> dict:
                                progress=False)
     finally:
         vp._instruction_table = table
-    r = _full(d / "rollout_empty")
-    return dict(r2=round(r["r2_mean"], 4), sr=round(r["sr_mean"], 4), per_dim_r2=[round(x, 3) for x in r["per_dim_r2"]])
+    return _scores(_full(d / "rollout_empty"))
 
 
 def _stage_c_row(cfg, store, d: Path, vname: str) -> dict:
@@ -124,16 +120,20 @@ def _stage_c_row(cfg, store, d: Path, vname: str) -> dict:
     t1 = time.time()
     rollout.rollout_report(cfg, store, d / "policy", d / f"encoder{sfx}", d / f"rollout{sfx}", split="test",
                            modality="full", videos=0, progress=False)
-    bv = _full(d / f"rollout{sfx}")
     ret = {sp: encoder.instruction_retrieval(cfg, store, d / f"encoder{sfx}", d / "policy", split=sp)
            for sp in ("test", "train")}
-    return dict(stage_c_s=round(t1 - t0, 1), brainvla_r2=round(bv["r2_mean"], 4), brainvla_sr=round(bv["sr_mean"], 4),
-                brainvla_per_dim_r2=[round(x, 3) for x in bv["per_dim_r2"]], retrieval=ret)
+    return dict(stage_c_s=round(t1 - t0, 1), **_scores(_full(d / f"rollout{sfx}"), "brainvla_"), retrieval=ret)
 
 
 def _full(rollout_dir: Path) -> dict:
     r = json.loads((rollout_dir / "rollout_full.json").read_text())
     return r[0] if isinstance(r, list) else r
+
+
+def _scores(r: dict, prefix: str = "") -> dict:
+    """A rollout's R², SR and per-dimension R² (rounded) under ``prefix``-ed keys."""
+    return {f"{prefix}r2": round(r["r2_mean"], 4), f"{prefix}sr": round(r["sr_mean"], 4),
+            f"{prefix}per_dim_r2": [round(x, 3) for x in r["per_dim_r2"]]}
 
 
 def _emit(out: Path, row: dict) -> None:
