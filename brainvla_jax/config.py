@@ -195,13 +195,17 @@ _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2,
 # Stage B: batch 32 under a cosine learning rate (session 11's grid, docs/method.md "Stage B's recipe"): at batch 8
 # the policy under-fitted (teacher-forced train R² 0.25 after 1,500 steps); on 2 cores batch 32 trains 1.2x (inside
 # the quickstart) to 2.2x (a short run alone) as many samples per second as batch 8 did in the quickstart.
+# Stage C: batch 32 (the paper's) with lambda_align 0.003 (ours; the paper: 0.01), from session 13's GPU grid
+# (docs/method.md "Stage C's batch and lambda"): at batch 8 BrainVLA's R² was 0.35 (D1) / 0.39 (D2) on the tiny
+# policies, at batch 32 0.38 / 0.44 with lambda 0.01 and 0.50 / 0.41 with 0.003; a stage-C step of batch 32 costs
+# about twice one of batch 8 on 2 cores. POYO keeps its batch of 8 (poyo_batch; it used to follow stage_c_batch).
 _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=32,
                        stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
                        stage_b_loss="mse", stage_b_pool=4096, stage_b_vision_probe=1.0, stage_b_lr_schedule="cosine",
-                       stage_c_steps=1500, stage_c_batch=8, stage_c_lr=1e-3, stage_c_patience=8,
+                       stage_c_steps=1500, stage_c_batch=32, lambda_align=0.003, stage_c_lr=1e-3, stage_c_patience=8,
                        ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                        max_test_episodes=24, render_size=128, obs_size=112,
-                       baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100,
+                       baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100, poyo_batch=8,
                        binned_baseline_epochs=30)
 # (ours) "small": the tiny architecture, data and every other budget, with the stage-B data and steps the tiny
 # oracle needed (docs/method.md, "Every training sample, rendered once" and "Stage B's recipe"): every training

@@ -407,7 +407,7 @@ def fit_stream(kind: str, train: list[dict], val: list[dict], cfg, seed: int = 0
         most = max(int(np.convolve(s["counts"].sum(1), np.ones(WINDOW_BINS))[: len(s["counts"])].max(initial=0))
                    for s in train + val)
         L = windows.bucket_length(2 * most + 2 * N)  # room for windows busier than the training ones (ours)
-        bs = 32 if cfg.name.startswith("paper") else min(32, cfg.stage_c_batch)
+        bs = cfg.poyo_batch_size
         steps_per_epoch = max(1, sum(int(s["mask"].sum()) for s in train) // bs)
         if cfg.baseline_steps_per_epoch is not None:
             steps_per_epoch = min(steps_per_epoch, cfg.baseline_steps_per_epoch)

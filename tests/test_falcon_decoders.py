@@ -110,6 +110,22 @@ def _fake_predictions(keys, rng, D=2):
     return preds, tgts, masks
 
 
+def test_streaming_poyo_trains_at_the_configs_poyo_batch(monkeypatch):
+    """fit_stream("poyo") draws its minibatches at ``cfg.poyo_batch_size`` — the field the pipeline's POYO reads —
+    not at a rule of its own (it used to apply the old preset-name rule: 32 for paper presets, else
+    min(32, stage_c_batch), which gave the tiny presets 32 once their stage C moved to batch 32)."""
+    import dataclasses
+
+    seen = []
+    real = streaming._poyo_batches
+    monkeypatch.setattr(streaming, "_poyo_batches", lambda s, n, sc, bs, *a: seen.append(bs) or real(s, n, sc, bs, *a))
+    cfg = dataclasses.replace(get_pipeline("debug"), stage_c_batch=32, poyo_batch=3, poyo_steps=1, poyo_eval_every=1)
+    assert cfg.poyo_batch_size == 3 and get_pipeline("tiny-d1").poyo_batch_size == 8
+    tr = _sessions()
+    stream = streaming.fit_stream("poyo", tr, tr[:1], cfg)
+    assert seen == [3, 3] and stream.decode(tr[0]["counts"][:40]).shape == (40, 2)
+
+
 def test_falcon_and_our_r2_agree_on_the_same_predictions():
     from vla_bridge import falcon
 
