@@ -195,10 +195,12 @@ _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2,
 # Stage B: batch 32 under a cosine learning rate (session 11's grid, docs/method.md "Stage B's recipe"): at batch 8
 # the policy under-fitted (teacher-forced train R² 0.25 after 1,500 steps); on 2 cores batch 32 trains 1.2x (inside
 # the quickstart) to 2.2x (a short run alone) as many samples per second as batch 8 did in the quickstart.
-# Stage C: batch 32 (the paper's) with lambda_align 0.003 (ours; the paper: 0.01), from session 13's GPU grid
-# (docs/method.md "Stage C's batch and lambda"): at batch 8 BrainVLA's R² was 0.35 (D1) / 0.39 (D2) on the tiny
-# policies, at batch 32 0.38 / 0.44 with lambda 0.01 and 0.50 / 0.41 with 0.003; a stage-C step of batch 32 costs
-# about twice one of batch 8 on 2 cores. POYO keeps its batch of 8 (poyo_batch; it used to follow stage_c_batch).
+# Stage C: batch 32 (the paper's), from session 13's GPU grid (docs/method.md "Stage C's batch and lambda"): at
+# batch 8 BrainVLA's R² was 0.35 (D1) / 0.39 (D2) on the tiny policies, at batch 32 0.38 / 0.44 with the paper's
+# lambda_align 0.01; D1 takes lambda_align 0.003 (ours: R² 0.50, held-out retrieval 0.33 against 0.20-0.26), D2
+# keeps 0.01 (0.003 gave the same BrainVLA and lost its retrieval: 0.05 against 0.21-0.26). A stage-C step of
+# batch 32 costs about twice one of batch 8 on 2 cores. POYO keeps its batch of 8 (poyo_batch; it used to follow
+# stage_c_batch).
 _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=32,
                        stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
                        stage_b_loss="mse", stage_b_pool=4096, stage_b_vision_probe=1.0, stage_b_lr_schedule="cosine",
@@ -220,8 +222,8 @@ _SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=3000, stage_b
 # for the words, failed wherever they were wrong. With the dropout it reads the markers (empty instruction: SR
 # 0.96, oracle 0.36 / 1.00) and BrainVLA's SR rose 0.33 -> 0.62 (15 of 24 trials). D1 keeps every instruction:
 # there the words name the task, which its frames do not show (dropout 0.5 cut D1's oracle from 0.53 / 0.29 to
-# 0.35 / 0.01).
-_D2_CPU = dict(stage_b_instruction_dropout=0.5)
+# 0.35 / 0.01). D2 keeps the paper's lambda_align (above).
+_D2_CPU = dict(stage_b_instruction_dropout=0.5, lambda_align=0.01)
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 

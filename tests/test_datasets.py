@@ -43,8 +43,10 @@ def test_session_day_and_store_meas():
 
 def test_presets_are_derived_per_family():
     """The D2 presets differ from their D1 family member only in name and dataset (dataclasses.replace), and the CPU
-    presets' D2 also in its stage-B recipe, the instruction dropout (docs/method.md, session 12)."""
-    recipe = {"tiny-d1": {"stage_b_instruction_dropout"}, "small-d1": {"stage_b_instruction_dropout"}}
+    presets' D2 also in its recipe: stage B's instruction dropout (docs/method.md, session 12) and stage C's
+    lambda_align (the paper's 0.01 where D1 takes 0.003; session 13)."""
+    cpu = {"stage_b_instruction_dropout", "lambda_align"}
+    recipe = {"tiny-d1": cpu, "small-d1": cpu}
     for d1, d2 in (("debug", "debug-d2"), ("tiny-d1", "tiny-d2"), ("small-d1", "small-d2"), ("paper-d1", "paper-d2")):
         a, b = dataclasses.asdict(get_pipeline(d1)), dataclasses.asdict(get_pipeline(d2))
         assert {k for k in a if a[k] != b[k]} == {"name", "dataset"} | recipe.get(d1, set())
