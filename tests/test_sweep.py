@@ -98,9 +98,10 @@ def m2_store(debug_stores):
 def test_vmapped_poyo_equals_sequential_train_poyo(m2_store, cell_programs):
     """2 cells (other fraction, other seed) sharded over the test session's 8 CPU devices (padded) against
     baselines.poyo.train_poyo per cell. Sharing one PRNG key/initialisation across cells, applying one cell's
-    samples or target scale to all, or losing a cell's early-stopping best state makes it fail. The vmapped
-    step compiles once: a shared batch whose length follows the step's union of rows recompiles (the GPU
-    regression of docs/benchmarks.md)."""
+    samples or target scale to all makes it fail (losing a cell's early-stopping best state does not: on the
+    debug store every evaluation improves, so the best state is the last — planted and measured 2026-12-22).
+    The vmapped step compiles once: a shared batch whose length follows the step's union of rows recompiles
+    (the GPU regression of docs/benchmarks.md)."""
     cells = _sweep(m2_store.path, "poyo").cells({})
     # (fraction 0.5, seed 0), (0.5, seed 1), (1.0, seed 1): the first two share a row at step 0 only (their
     # union has 11 rows, then 12), so a union-length batch would compile the step twice
@@ -117,7 +118,9 @@ def test_vmapped_poyo_equals_sequential_train_poyo(m2_store, cell_programs):
         np.testing.assert_array_equal(ref_data.scale, data[i].scale)
         a = np.asarray(ref(*tok))
         b = np.asarray(engine.unstack(states, i).model()(*tok))
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * np.abs(a).max())
+        # rtol 1e-3: on a CPU without AVX-512 one cell ends 2.1e-4 (relative) from its sequential run after
+        # training; distinct cells are 0.35-0.48 apart (absolute, outputs of size 0.1-0.35)
+        np.testing.assert_allclose(b, a, rtol=1e-3, atol=1e-4 * np.abs(a).max())
         outs.append(a)
     # the cells really differ (so sharing a key or a batch across cells could not pass by accident)
     assert min(np.abs(outs[i] - outs[j]).max() for i, j in ((0, 1), (0, 2), (1, 2))) > 1e-3
