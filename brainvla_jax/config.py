@@ -104,6 +104,11 @@ class PipelineConfig:
     # and a fraction stage_c_unit_swap of the units swapped pairwise; 0 = off (the paper, and every preset today)
     stage_c_unit_dropout: float = 0.0
     stage_c_unit_swap: float = 0.0
+    # (ours) causal spike-rate normalisation of the spike encoders' inputs — BrainVLA's stage C, retrieval and
+    # rollouts, and the POYO baseline (data.windows.running_unit_bias; docs/method.md "Session 2026-12-22 (15)"):
+    # each unit's rate over this many seconds of the session's own past; its spikes weigh 1 / rate in the
+    # cross-attention, so gain and baseline drift between sessions cancel. 0 = off (the paper's raw tokens)
+    spike_norm_s: float = dataclasses.field(default=0.0, metadata=OMIT_AT_DEFAULT)
     ckpt_every: int = 500
     baseline_epochs: int = 30
     baseline_patience: int = 6
@@ -160,9 +165,21 @@ class PipelineConfig:
         if not (0.0 <= self.stage_c_unit_dropout < 1.0 and 0.0 <= self.stage_c_unit_swap <= 1.0):
             raise ValueError(f"PipelineConfig.stage_c_unit_dropout must be in [0, 1) and stage_c_unit_swap in [0, 1], "
                              f"got {self.stage_c_unit_dropout} and {self.stage_c_unit_swap} (0 turns each off)")
+        if not (self.spike_norm_s == 0.0 or self.spike_norm_s >= 1.0):
+            raise ValueError(f"PipelineConfig.spike_norm_s must be 0 (off) or >= 1 s (the window), got "
+                             f"{self.spike_norm_s!r}")
         for f_ in ("baseline_calib_bins", "stage_b_steps", "stage_b_batch", "stage_c_steps", "stage_c_batch", "rollout_batch"):
             if getattr(self, f_) < 1:
                 raise ValueError(f"PipelineConfig.{f_} must be ≥ 1, got {getattr(self, f_)}")
+
+    def require_raw_spikes(self, where: str) -> None:
+        """Fail loudly where a path feeds the spike encoder raw tokens but ``spike_norm_s`` asks for the
+        spike-rate normalisation (paths that do not implement it yet)."""
+        if self.spike_norm_s:
+            raise NotImplementedError(f"{where} does not implement the spike-rate normalisation (spike_norm_s="
+                                      f"{self.spike_norm_s:g}, the CPU presets' default): use a config with "
+                                      f"spike_norm_s=0 — dataclasses.replace(cfg, spike_norm_s=0.0) — and an encoder "
+                                      f"trained with it.")
 
     @property
     def spec(self) -> datasets.DatasetSpec:
@@ -201,6 +218,13 @@ _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2,
 # keeps 0.01 (0.003 gave the same BrainVLA and lost its retrieval: 0.05 against 0.21-0.26). A stage-C step of
 # batch 32 costs about twice one of batch 8 on 2 cores. POYO keeps its batch of 8 (poyo_batch; it used to follow
 # stage_c_batch).
+# Normalisation (ours, session 15's GPU grid, docs/method.md "Spike-rate normalisation"): the spike encoders
+# (BrainVLA's and POYO's) weigh each spike by 10 Hz / its unit's rate over the session's last 30 s
+# (spike_norm_s), which cancels the simulator's per-unit gain and baseline drift to the held-out days (BrainVLA's
+# R² rose on all four tiny/small policies: D1 0.44 -> 0.50, 0.37 -> 0.48; D2 0.36 -> 0.41, 0.56 -> 0.58); the
+# binned baselines get their per-session counterpart, each test session's first 10 s z-score (baseline_norm
+# "calibration": the Wiener filter rose 0.32 -> 0.39 on D1, 0.28 -> 0.33 on D2), so that every row of Table 1
+# is normalised per session, causally.
 _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=32,
                        stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
                        stage_b_loss="mse", stage_b_pool=4096, stage_b_vision_probe=1.0, stage_b_lr_schedule="cosine",
@@ -208,7 +232,7 @@ _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=15
                        ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                        max_test_episodes=24, render_size=128, obs_size=112,
                        baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100, poyo_batch=8,
-                       binned_baseline_epochs=30)
+                       binned_baseline_epochs=30, spike_norm_s=30.0, baseline_norm="calibration")
 # (ours) "small": the tiny architecture, data and every other budget, with the stage-B data and steps the tiny
 # oracle needed (docs/method.md, "Every training sample, rendered once" and "Stage B's recipe"): every training
 # sample is rendered once into the pool (stage_b_pool >= the training set; the tiny stores hold 11k / 13k) instead

@@ -54,6 +54,8 @@ class EpisodeBatch:
     n_spikes: jax.Array       # int32 [E]
     flags: jax.Array          # float32 [E, 3] modality flags (vision, proprio, neural), 1 keep / 0 remove
     instruction_ids: jax.Array  # int32 [E, Q] instruction at each query bin (oracle conditioning only)
+    # float32 [E, Q, N] spike-rate normalisation of each query's window (windows.running_unit_bias; None = off)
+    unit_bias: jax.Array | None = None
 
     @property
     def n_episodes(self) -> int:
@@ -74,22 +76,27 @@ def bucket(n: int, minimum: int = 64) -> int:
 
 def pack_episodes(episodes: list[dict], spikes_by_session: dict[str, Any], make_init: Callable[[dict], Any],
                   chunk: int = 8, flags: np.ndarray | None = None, min_queries: int = 1,
-                  max_spikes: int | None = None) -> tuple[EpisodeBatch, int]:
+                  max_spikes: int | None = None, spike_norm_s: float = 0.0,
+                  n_units: int | None = None) -> tuple[EpisodeBatch, int]:
     """Build an :class:`EpisodeBatch` from store episodes (host side, once per evaluation).
 
     episodes: dicts from ``EpisodeStore.episode``; spikes_by_session: ``SessionSpikes`` per session id;
-    make_init: episode dict -> env init pytree (numpy leaves). Returns (batch, max_window_spikes): the largest
+    make_init: episode dict -> env init pytree (numpy leaves); spike_norm_s > 0: each query's
+    ``windows.running_unit_bias`` over that many seconds of the session's past, for ``n_units`` units (the
+    recorded spikes do not depend on the policy, so it is computed here, once). Returns (batch, max_window_spikes): the largest
     number of spikes any single window holds — the static ``max_spikes`` of the on-device tokeniser, bucketed.
     """
     E = len(episodes)
     if E == 0:
         raise ValueError("pack_episodes: no episodes to roll out (empty split or session filter)")
+    if spike_norm_s > 0 and not n_units:
+        raise ValueError("pack_episodes: spike_norm_s > 0 needs n_units (the recording's units)")
     lengths = np.array([int(e["length"]) for e in episodes], np.int32)
     # queries rounded up to a multiple of 8 (static shapes: batches of similar length share one compile;
     # the padded queries run on masked bins and cost at most 7 extra policy calls)
     Q = max(min_queries, int(np.ceil(int(np.ceil(lengths.max() / chunk)) / 8.0)) * 8)
     t_end = np.zeros((E, Q), np.float64)
-    per_ep_spikes, max_win = [], 0
+    per_ep_spikes, max_win, unit_bias = [], 0, []
     for i, e in enumerate(episodes):
         sp = spikes_by_session[e["session"]]
         start = int(e["start_bin"])
@@ -106,6 +113,9 @@ def pack_episodes(episodes: list[dict], spikes_by_session: dict[str, Any], make_
         max_win = max(max_win, int((b - a).max(initial=0)))
         per_ep_spikes.append((st - base, su))
         t_end[i] = te - base
+        if spike_norm_s > 0:
+            unit_bias.append(windows.running_unit_bias(sp.spike_times, sp.spike_units, n_units, te,
+                                                       windows.session_start(sp.bin_end), spike_norm_s))
     S = bucket(max(len(s[0]) for s in per_ep_spikes) + 1)
     spike_times = np.full((E, S), np.inf, np.float32)
     spike_units = np.zeros((E, S), np.int32)
@@ -130,7 +140,7 @@ def pack_episodes(episodes: list[dict], spikes_by_session: dict[str, Any], make_
         flags = np.ones((E, 3), np.float32)
     batch = EpisodeBatch(init=init, length=lengths, t_end=t_end.astype(np.float32), spike_times=spike_times,
                          spike_units=spike_units, n_spikes=n_spikes, flags=np.asarray(flags, np.float32),
-                         instruction_ids=instr)
+                         instruction_ids=instr, unit_bias=np.stack(unit_bias) if unit_bias else None)
     return batch, bucket(max_win if max_spikes is None else max_spikes, 64)
 
 
@@ -197,7 +207,10 @@ def observe_fn(spec: RolloutSpec, encode: Callable | None):
         lat = None
         if encode is not None:
             unit, time, typ, mask = _tokens(spec, batch, q)
-            lat = encode(enc_params, unit, time, typ, mask)
+            if batch.unit_bias is None:
+                lat = encode(enc_params, unit, time, typ, mask)
+            else:  # the spike-rate normalisation of this query's windows
+                lat = encode(enc_params, unit, time, typ, mask, batch.unit_bias[:, q])
         obs = Observation(image=image, proprio=prop, latents=lat, instruction_ids=batch.instruction_ids[:, q])
         f = batch.flags
         return apply_modality_flags(obs, f[:, 0], f[:, 1], f[:, 2])

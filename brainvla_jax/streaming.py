@@ -398,6 +398,7 @@ def fit_stream(kind: str, train: list[dict], val: list[dict], cfg, seed: int = 0
         from brainvla_jax.baselines import poyo
         from brainvla_jax.data import windows
 
+        cfg.require_raw_spikes("fit_stream('poyo') (FALCON streaming)")
         N, D = int(train[0]["counts"].shape[1]), int(train[0]["velocity"].shape[1])
         pcfg = poyo.poyo_config(cfg.encoder, out_dim=D)
         pcfg = dataclasses.replace(pcfg, encoder=dataclasses.replace(pcfg.encoder,

@@ -56,8 +56,12 @@ def test_session_norm_is_not_causal(data):
     assert np.abs(a[:k + 1] - b[:k + 1]).max() > 1e-3
 
 
-def test_default_is_causal_train_statistics():
-    assert get_pipeline("tiny-d1").baseline_norm == "train" and get_pipeline("paper-d2").baseline_norm == "train"
+def test_presets_normalise_causally():
+    """The paper presets: pooled training statistics (the default); the CPU presets: each test session's
+    calibration block, the binned counterpart of their spike encoders' spike-rate normalisation (config.py)."""
+    assert get_pipeline("paper-d2").baseline_norm == "train" and get_pipeline("paper-d2").spike_norm_s == 0
+    for name in ("tiny-d1", "tiny-d2", "small-d1", "small-d2"):
+        assert get_pipeline(name).baseline_norm == "calibration" and get_pipeline(name).spike_norm_s == 30.0
     with pytest.raises(ValueError, match="baseline_norm"):
         dataclasses.replace(get_pipeline("debug"), baseline_norm="test")
 

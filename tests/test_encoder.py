@@ -191,6 +191,58 @@ def test_token_permutation_changes_nothing(enc):
     np.testing.assert_allclose(z1, z0, atol=1e-5)
 
 
+def _duplicate_spikes(u, t, c, m, unit, times=2):
+    """The token rows with every SPIKE token of ``unit`` repeated ``times`` times (same time)."""
+    sel = (u == unit) & (c == SPIKE) & m
+    extra = [np.where(sel, x, y) for x, y in ((u, 0), (t, 0.0), (c, SPIKE), (sel, False))]
+    return [np.concatenate([a] + [e] * (times - 1), 1) for a, e in zip((u, t, c, m), extra)]
+
+
+def test_unit_bias_weighs_a_spike_like_its_duplicates(enc):
+    """The spike-rate normalisation's mechanism (``unit_bias``): a log-weight of log 2 on a unit's spike tokens
+    is the same attention input as each of its spikes twice; zero bias is the paper's encoder; START/END
+    tokens carry no bias (a bias on a unit without spikes changes nothing)."""
+    u, t, c, m = make_tokens(np.random.default_rng(8), 3, 16, 30, pad=4)
+    z0 = np.asarray(enc(u, t, c, m))
+    np.testing.assert_array_equal(np.asarray(enc(u, t, c, m, unit_bias=np.zeros((3, 16), np.float32))), z0)
+    unit = int(u[0][(c[0] == SPIKE) & m[0]][0])
+    bias = np.zeros((3, 16), np.float32)
+    bias[:, unit] = np.log(2.0)
+    z_bias = np.asarray(enc(u, t, c, m, unit_bias=bias))
+    z_dup = np.asarray(enc(*_duplicate_spikes(u, t, c, m, unit)))
+    np.testing.assert_allclose(z_bias, z_dup, atol=2e-5)
+    assert np.abs(z_bias - z0).max() > 1e-3  # the weight moved the output
+    silent = [k for k in range(16) if not ((u == k) & (c == SPIKE) & m).any()]
+    if silent:
+        b2 = np.zeros((3, 16), np.float32)
+        b2[:, silent] = 3.0
+        np.testing.assert_array_equal(np.asarray(enc(u, t, c, m, unit_bias=b2)), z0)
+    with pytest.raises(ValueError, match="unit_bias must be float"):
+        enc(u, t, c, m, unit_bias=np.zeros((3, 17), np.float32))
+
+
+def test_running_normalisation_makes_the_encoder_blind_to_a_units_gain(enc):
+    """Every spike of unit 3 twice in a whole session (its rate x2, a gain change): with the normalisation the
+    encoder's input and output are the same as before; without it they differ."""
+    from brainvla_jax.data.windows import running_unit_bias, tokenize_windows
+
+    rng = np.random.default_rng(9)
+    st = np.sort(rng.uniform(0, 20, 3000))
+    su = rng.integers(0, 16, st.size).astype(np.int32)
+    d = su == 3
+    st2 = np.sort(np.concatenate([st, st[d]]), kind="stable")
+    su2 = np.concatenate([su, su[d]])[np.argsort(np.concatenate([st, st[d]]), kind="stable")]
+    te = np.array([5.0, 12.5, 19.0])
+
+    def run(times, units, norm):
+        tb = tokenize_windows(times, units, 16, te, buckets=(1024,))
+        ub = running_unit_bias(times, units, 16, te, 0.0, 30.0) if norm else None
+        return np.asarray(enc(tb.unit, tb.time, tb.type, tb.mask, unit_bias=ub))
+
+    np.testing.assert_allclose(run(st2, su2, True), run(st, su, True), atol=2e-5)
+    assert np.abs(run(st2, su2, False) - run(st, su, False)).max() > 1e-3
+
+
 def test_batch_rows_are_independent(enc):
     u, t, c, m = make_tokens(np.random.default_rng(6), 4, 16, 12)
     z = enc(u, t, c, m)

@@ -275,3 +275,40 @@ class _Spikes:
     spike_times = np.zeros(0)
     spike_units = np.zeros(0, np.int32)
     bin_end = np.arange(1, 100_000) * 0.02
+
+
+def _encode_bias(params, unit, time, typ, mask, unit_bias):
+    """Stand-in encoder that writes each window's spike-rate normalisation into the latents (weighted sum over
+    units), so that the policy sees which ``unit_bias`` reached the encoder at every query."""
+    w = jnp.arange(1, unit_bias.shape[1] + 1, dtype=jnp.float32)
+    v = (unit_bias * w).sum(-1)
+    return jnp.broadcast_to(v[:, None, None], (unit.shape[0], 38, 4)) * params
+
+
+def test_rollout_gives_each_query_its_own_causal_spike_rate_normalisation(d2):
+    """``spike_norm_s`` > 0: at query q of an episode the encoder gets each unit's log(10 Hz / rate) over the
+    session's last 30 s before that query's window end (a direct count, here) — not one per episode, nothing
+    from after the query; the oracle path (no encoder) gets none."""
+    store, env = d2["store"], d2["env"]
+    ids = np.array(d2["ids"][:2])
+    pol = _HostPolicy()
+    rollout_stage.causal_rollout(store, ids, pol, _encode_bias, jnp.float32(1.0), batch_size=2, progress=False,
+                                 env=env, spike_norm_s=30.0)
+    seen = np.stack([np.asarray(o.latents)[:, 0, 0] for o in pol.seen])          # [Q, E]
+    w = np.arange(1, store.n_units + 1)
+    for j, k in enumerate(ids):
+        e = store.episode(int(k))
+        sp = store.session_spikes(e["session"])
+        t0 = sp.bin_end[0] - (sp.bin_end[1] - sp.bin_end[0])
+        for q in range(int(np.ceil(int(e["length"]) / 8))):
+            te = sp.bin_end[int(e["start_bin"]) + 8 * q]
+            lo = max(t0, te - 30.0)
+            n = np.array([np.sum((sp.spike_times >= lo) & (sp.spike_times < te) & (sp.spike_units == u))
+                          for u in range(store.n_units)])
+            want = np.log(10.0) - np.log(np.maximum(n / max(te - lo, 1.0), 1.0))
+            assert seen[q, j] == pytest.approx(float((want * w).sum()), rel=1e-5, abs=1e-4), (j, q)
+    assert len({round(float(x), 4) for x in seen[:, 0]}) > 1  # it changes over the episode
+    batch, _ = rollout.pack_episodes([store.episode(int(k)) for k in ids], d2["spikes"], env.make_init)
+    assert batch.unit_bias is None
+    with pytest.raises(ValueError, match="needs n_units"):
+        rollout.pack_episodes([store.episode(int(k)) for k in ids], d2["spikes"], env.make_init, spike_norm_s=30.0)

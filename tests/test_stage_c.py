@@ -403,3 +403,46 @@ def test_validation_action_l1_keeps_the_prediction_a_tensor_on_its_device():
 
     actions = np.zeros((2, 8, 3), np.float32)
     assert validation_action_l1(Policy(), None, np.zeros((2, 3)), actions, np.zeros((2, 4, 5))) == pytest.approx(1.0)
+
+
+def test_stage_c_trains_on_the_spike_rate_normalisation_it_records(debug_stores, debug_policy_m2, tmp_path,
+                                                                    monkeypatch):
+    """``spike_norm_s`` > 0: stage C's training batches reach the encoder step with each window's ``unit_bias``
+    (the sampler's), ``encoder.json`` records the setting, and ``load_encoder`` refuses a config without it
+    (an encoder read with other inputs than it was trained on)."""
+    import json
+
+    import vla_bridge.train as vt
+
+    from brainvla_jax.data.episodes import EpisodeStore
+
+    cfg = dataclasses.replace(get_pipeline("debug-d2"), spike_norm_s=30.0)
+    a = tmp_path / "align"
+    encoder_stage.stage_c(cfg, debug_stores["m2"], a, debug_policy_m2, objective="align", steps=1, progress=False)
+    assert json.loads((a / "encoder.json").read_text())["spike_norm_s"] == 30.0
+    store = EpisodeStore(debug_stores["m2"])
+    try:
+        encoder_stage.load_encoder(a, cfg, store)
+        with pytest.raises(ValueError, match="trained with spike_norm_s=30"):
+            encoder_stage.load_encoder(a, get_pipeline("debug-d2"), store)
+        n_units = store.n_units
+    finally:
+        store.close()
+    got = {}
+
+    class _Stop(Exception):
+        pass
+
+    def spy(*args, **kw):
+        def step(params, opt_state, batch):
+            got["batch"] = batch
+            raise _Stop
+
+        return step
+
+    monkeypatch.setattr(vt, "make_stage_c_step", spy)
+    with pytest.raises(_Stop):
+        encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / "both", debug_policy_m2, objective="both", steps=1,
+                              progress=False)
+    ub = np.asarray(got["batch"]["unit_bias"])
+    assert ub.shape == (cfg.stage_c_batch, n_units) and np.isfinite(ub).all() and np.ptp(ub) > 0

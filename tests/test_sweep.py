@@ -426,3 +426,36 @@ def test_cli_sweep_reports_spec_errors(tmp_path):
     p.write_text('store = "m2.h5"\ndataset = "m2"\npreset = "debug-d2"\n[axes]\nvarient = ["lstm"]\n')
     r = CliRunner().invoke(app, ["sweep", "--spec", str(p), "--out", str(tmp_path / "o")])
     assert r.exit_code != 0 and "Did you mean 'variant'" in r.output, r.output
+
+
+def test_poyo_cells_train_and_decode_with_the_spike_rate_normalisation(m2_store):
+    """``spike_norm_s`` > 0 (the CPU presets): POYO's training and validation batches carry each window's
+    ``unit_bias`` (the sampler's), and the sweep's decoder hands every test window its own
+    ``windows.running_unit_bias`` — training and test see the same normalisation."""
+    import dataclasses
+
+    from brainvla_jax.config import get_pipeline
+    from brainvla_jax.data import windows
+    from brainvla_jax.stages.baselines import poyo_data
+
+    cfg = dataclasses.replace(get_pipeline("debug-d2"), spike_norm_s=30.0)
+    store = m2_store
+    data = poyo_data(store, cfg)
+    b = data.batch(0)
+    assert b["unit_bias"].shape == (cfg.poyo_batch_size, store.n_units)
+    assert all("unit_bias" in vb for vb in data.val_batches)
+    assert "unit_bias" not in poyo_data(store, get_pipeline("debug-d2")).batch(0)
+    eps = trainers.test_episodes(store, cfg)[:1]
+    seen = []
+
+    def forward(tok):
+        seen.append(tok)
+        return np.zeros((1, len(tok["unit"]), 1, 2), np.float32)
+
+    trainers.poyo_decode(store, eps, forward, np.ones((1, 2), np.float32), chunk=16, spike_norm_s=30.0)
+    e = store.episode(int(eps[0]))
+    sp = store.session_spikes(e["session"])
+    te = sp.bin_end[int(e["start_bin"]):int(e["start_bin"]) + 16]
+    want = windows.running_unit_bias(sp.spike_times, sp.spike_units, store.n_units, te,
+                                     windows.session_start(sp.bin_end), 30.0)
+    np.testing.assert_array_equal(seen[0]["unit_bias"], want)

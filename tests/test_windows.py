@@ -7,7 +7,7 @@ import pytest
 
 from brainvla_jax.data.windows import (
     DEFAULT_BUCKETS, END, SPIKE, START, TokenBatch, bucket_length, count_history, max_window_spikes,
-    tokenize_windows, window_tokens_jax,
+    running_unit_bias, session_start, tokenize_windows, window_tokens_jax,
 )
 
 
@@ -203,3 +203,26 @@ def test_count_history():
     np.testing.assert_array_equal(h[2], counts[3:6])
     with pytest.raises(ValueError, match=r"\[0, T=6\)"):
         count_history(counts, [6], 2)
+
+
+def test_running_unit_bias_counts_the_sessions_own_past_only():
+    """The definition, by a direct loop: unit u's rate over [max(t_start, t_end − H), t_end) (at least 1 s),
+    floored at 1 Hz, bias log(10 Hz / rate); spikes at or after t_end and before t_start are not read."""
+    t, u = _session(n_units=6, rate=4.0, dur=40.0, seed=3)
+    u[u == 5] = 4  # unit 5 silent: the floor
+    t_start, H = 2.0, 10.0
+    te = np.array([2.5, 3.0, 7.77, 12.0, 30.0, 39.9])
+    got = running_unit_bias(t, u, 6, te, t_start, H)
+    for q, e in enumerate(te):
+        lo = max(t_start, e - H)
+        for k in range(6):
+            n = np.sum((t >= lo) & (t < e) & (u == k))
+            want = np.log(10.0) - np.log(max(n / max(e - lo, 1.0), 1.0))
+            assert got[q, k] == pytest.approx(want, abs=1e-5), (q, k)
+    # causal: spikes after the last query and before t_start change nothing
+    t2 = np.concatenate([[0.5, 1.0], t, [39.95, 39.99]])
+    u2 = np.concatenate([[0, 0], u, [1, 1]]).astype(np.int32)
+    np.testing.assert_array_equal(running_unit_bias(t2, u2, 6, te, t_start, H), got)
+    with pytest.raises(ValueError, match="history must be >= the window"):
+        running_unit_bias(t, u, 6, te, t_start, 0.5)
+    assert session_start(np.array([0.02, 0.04, 0.06])) == pytest.approx(0.0)

@@ -215,6 +215,7 @@ class BrainVLADecoder(BCIDecoder):
                                                conditioning)
             out_dim = policy.cfg.hidden_size
             if encoder_dir is not None:
+                cfg.require_raw_spikes("the FALCON streaming BrainVLA decoder")
                 encode_fn, params = encoder_stage.load_encoder(encoder_dir, cfg, store)
                 del encode_fn
                 state, ecfg = encoder_stage._encoder_state(cfg, store, out_dim, 1e-3)

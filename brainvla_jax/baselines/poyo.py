@@ -101,12 +101,13 @@ class POYOReadout(nnx.Module):
         self.dec_ffn = FeedForward(e.dim, e.ffn_mult, e.ffn_dropout, dt, rngs=rngs)
         self.readout = _linear(e.dim, cfg.out_dim, rngs=rngs)
 
-    def __call__(self, unit, time, type_, mask, *, query_time=None, dropout_key=None) -> jax.Array:
+    def __call__(self, unit, time, type_, mask, *, query_time=None, dropout_key=None, unit_bias=None) -> jax.Array:
         """Args: token arrays ``[B, L]`` (see :class:`SpikeEncoder`); ``query_time`` float ``[Q]`` or
-        ``[B, Q]`` (default: :meth:`POYOConfig.query_times`); ``dropout_key`` (None = evaluation)."""
+        ``[B, Q]`` (default: :meth:`POYOConfig.query_times`); ``dropout_key`` (None = evaluation);
+        ``unit_bias`` ``[B, N]``: the spike-rate normalisation (``SpikeEncoder.encode_latents``; None = off)."""
         e = self.cfg.encoder
         k = (lambda i: None) if dropout_key is None else (lambda i: jax.random.fold_in(dropout_key, i))
-        lat = self.encoder.encode_latents(unit, time, type_, mask, dropout_key=k(0))
+        lat = self.encoder.encode_latents(unit, time, type_, mask, dropout_key=k(0), unit_bias=unit_bias)
         b = lat.shape[0]
         qt = jnp.asarray(self.cfg.query_times() if query_time is None else query_time, jnp.float32)
         if qt.ndim == 1:
@@ -127,7 +128,7 @@ def _tok(batch):
 def poyo_mse_loss(model: POYOReadout, batch, key) -> tuple[jax.Array, dict]:
     """Masked MSE on velocity: ``batch["target"]`` float ``[B, Q, D]``, optional ``batch["target_mask"]``
     bool ``[B, Q]`` (e.g. the eval mask); mean over valid (query, dim) entries."""
-    pred = model(*_tok(batch), dropout_key=key)
+    pred = model(*_tok(batch), dropout_key=key, unit_bias=batch.get("unit_bias"))
     err = (pred - batch["target"].astype(jnp.float32)) ** 2
     m = batch["target_mask"].astype(jnp.float32)[..., None] if "target_mask" in batch else jnp.ones(err.shape[:2] + (1,))
     m = jnp.broadcast_to(m, err.shape)
@@ -169,7 +170,7 @@ def make_poyo_eval(val_batches: Sequence[Any]) -> Callable[[TrainState], dict]:
 
     @jax.jit
     def sse(state, batch):
-        pred = state.model()(*_tok(batch))
+        pred = state.model()(*_tok(batch), unit_bias=batch.get("unit_bias"))
         err = (pred - batch["target"].astype(jnp.float32)) ** 2
         m = batch["target_mask"].astype(jnp.float32)[..., None] if "target_mask" in batch else jnp.ones(err.shape[:2] + (1,))
         m = jnp.broadcast_to(m, err.shape)

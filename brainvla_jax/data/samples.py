@@ -76,11 +76,13 @@ class StoreSampler:
     samples stage B and C train on; False: every eval-mask bin of every episode (the POYO/LSTM baselines).
     fraction / subset_seed: keep only :func:`keep_episodes`' episodes of every session (subset_seed None: the
     first ``fraction``; an int: a seeded random subset of the split's episodes of that session).
+    spike_norm_s: > 0 adds each window's ``unit_bias`` (causal spike-rate normalisation over that many seconds
+    of the session's past, ``PipelineConfig.spike_norm_s``); 0 = the paper's raw spike tokens.
     """
 
     def __init__(self, store: EpisodeStore, split: str | Sequence[str], batch_size: int, seed: int = 0,
                  require_instruction: bool = True, fraction: float = 1.0, buckets=windows.DEFAULT_BUCKETS,
-                 subset_seed: int | None = None):
+                 subset_seed: int | None = None, spike_norm_s: float = 0.0):
         self.store, self.batch_size, self.seed = store, int(batch_size), int(seed)
         splits = [split] if isinstance(split, str) else list(split)
         rows = []
@@ -121,6 +123,7 @@ class StoreSampler:
                 mx = max(mx, windows.max_window_spikes(sp.spike_times, t_end[m]))
         self.n_units = store.n_units
         self.token_len = windows.bucket_length(mx + 2 * self.n_units, buckets)
+        self.spike_norm_s = float(spike_norm_s)  # causal spike-rate normalisation (ours; 0 = off, the paper)
 
     def __len__(self) -> int:
         return len(self.data.rows)
@@ -131,7 +134,8 @@ class StoreSampler:
         return rng.integers(0, len(self.data.rows), self.batch_size)
 
     def tokens(self, idx: np.ndarray) -> dict:
-        """Spike-window tokens of samples ``idx``: unit/time/type/mask [B, token_len]."""
+        """Spike-window tokens of samples ``idx``: unit/time/type/mask [B, token_len] (and unit_bias [B, N] of
+        the running spike-rate normalisation when ``spike_norm_s`` > 0: :func:`windows.running_unit_bias`)."""
         B, L = len(idx), self.token_len
         out = dict(unit=np.zeros((B, L), np.int32), time=np.zeros((B, L), np.float32),
                    type=np.zeros((B, L), np.int32), mask=np.zeros((B, L), bool))
@@ -143,6 +147,10 @@ class StoreSampler:
                                           min_len=L, buckets=(L,))
             out["unit"][sel], out["time"][sel] = tb.unit, tb.time
             out["type"][sel], out["mask"][sel] = tb.type, tb.mask
+            if self.spike_norm_s > 0:
+                out.setdefault("unit_bias", np.zeros((B, self.n_units), np.float32))[sel] = windows.running_unit_bias(
+                    sp.spike_times, sp.spike_units, self.n_units, self.data.t_end[idx[sel]], windows.session_start(sp.bin_end),
+                    self.spike_norm_s)
         return out
 
     def arrays(self, idx: np.ndarray, names=("pose", "chunk", "chunk_mask", "instruction_id", "action", "qpos",

@@ -202,6 +202,59 @@ def window_tokens_jax(spike_times, spike_units, n_spikes, n_units: int, t_end, m
     return unit, time, typ, mask
 
 
+def session_start(bin_end) -> float:
+    """Start (s) of a session's first bin: ``bin_end[0]`` minus one bin width (20 ms for a single bin)."""
+    be = np.asarray(bin_end, np.float64).reshape(-1)
+    if be.size == 0:
+        raise ValueError("a session without bins has no start")
+    return float(be[0] - (be[1] - be[0] if be.size > 1 else 0.02))
+
+
+#: Rates below this (Hz) count as this in :func:`running_unit_bias` (units silent so far; ours).
+RATE_FLOOR_HZ = 1.0
+#: The rate (Hz) whose spikes keep weight 1 under :func:`running_unit_bias` (ours: a typical motor-cortex unit;
+#: it keeps spike tokens about as heavy, against the START/END tokens, as without the normalisation).
+REFERENCE_RATE_HZ = 10.0
+
+
+def running_unit_bias(spike_times, spike_units, n_units: int, t_end, t_start: float, history_s: float,
+                      floor_hz: float = RATE_FLOOR_HZ, window: float = 1.0) -> np.ndarray:
+    """Causal spike-rate normalisation of the spike encoder (ours): per-query, per-unit attention log-weights.
+
+    For a query ending at ``t_end``, r_u is unit u's rate over the last ``history_s`` seconds,
+    ``[max(t_start, t_end − history_s), t_end)`` (the session's own past only — ``t_start`` is its first bin's
+    start — and at least ``window`` long), floored at ``floor_hz``; ``bias_u = log(10 Hz / r_u)``
+    (:data:`REFERENCE_RATE_HZ`). A spike of unit u then weighs ``10 Hz / r_u`` in the encoder's
+    cross-attention, so a unit's attention mass follows its count relative to its own recent rate in this
+    session, as z-scoring does for binned counts: a unit whose rate scales by g between sessions (gain or
+    baseline drift) gives the encoder the same input, exactly, once its history has the new rate.
+
+    Args:
+      spike_times, spike_units: one session's sorted spikes; n_units: its units.
+      t_end: float [Q] query window ends (s). Returns float32 [Q, n_units].
+
+    >>> st, su = np.array([0.1, 0.2, 0.3, 0.4, 0.5]), np.array([0, 0, 0, 0, 1])
+    >>> [round(float(x), 3) for x in running_unit_bias(st, su, 2, [1.0], 0.0, 30.0)[0]]  # 4 Hz; 1 Hz
+    [0.916, 2.303]
+    """
+    if not history_s >= window:
+        raise ValueError(f"spike-rate normalisation history must be >= the window ({window} s), got {history_s!r}.")
+    if not floor_hz > 0:
+        raise ValueError(f"rate floor must be > 0 Hz, got {floor_hz!r}.")
+    st, su = _check_spikes(spike_times, spike_units, n_units, validate=False)
+    te = np.asarray(t_end, np.float64).reshape(-1)
+    lo_t = np.maximum(float(t_start), te - history_s)
+    dur = np.maximum(te - lo_t, window)
+    order = np.argsort(su, kind="stable")  # spikes grouped by unit, time-sorted within a unit
+    first = np.searchsorted(su[order], np.arange(n_units + 1))
+    ts = st[order]
+    count = np.empty((te.size, n_units), np.float64)
+    for u in range(n_units):
+        tu = ts[first[u]:first[u + 1]]
+        count[:, u] = np.searchsorted(tu, te, side="left") - np.searchsorted(tu, lo_t, side="left")
+    return (np.log(REFERENCE_RATE_HZ) - np.log(np.maximum(count / dur[:, None], floor_hz))).astype(np.float32)
+
+
 def count_history(counts, k, n_lags: int) -> np.ndarray:
     """Causal binned history: for each query bin k, bins k−n_lags+1 .. k (oldest first), zero before bin 0.
 

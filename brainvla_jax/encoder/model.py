@@ -251,9 +251,10 @@ class RotaryCrossAttention(nnx.Module):
         """``[..., Dc] -> [..., 2 H Dh]`` (K then V)."""
         return self.to_kv(self.norm_context(ctx))
 
-    def __call__(self, x_q, q_cs, kv, k_cs, mask=None, dropout_key=None):
+    def __call__(self, x_q, q_cs, kv, k_cs, mask=None, dropout_key=None, bias=None):
         """Args: x_q ``[B, Nq, D]``; q_cs cos/sin at query times; kv ``[B, Nk, 2 H Dh]``; k_cs cos/sin
-        at key times; mask bool ``[B, Nk]``. Returns float32 ``[B, Nq, D]``."""
+        at key times; mask bool ``[B, Nk]``; bias float ``[B, Nk]`` (log-weights of the keys, or None).
+        Returns float32 ``[B, Nq, D]``."""
         b, nq, _ = x_q.shape
         q = self.to_q(self.norm(x_q)).reshape(b, nq, self.heads, self.head_dim)
         k, v = jnp.split(kv, 2, axis=-1)
@@ -261,7 +262,7 @@ class RotaryCrossAttention(nnx.Module):
         v = v.reshape(*v.shape[:2], self.heads, self.head_dim)
         out = rotary_attention(q, k, v, q_cs, k_cs, mask, rotate_value=self.rotate_value,
                                matmul_dtype=self.matmul_dtype, dropout_rate=self.attn_dropout,
-                               dropout_key=dropout_key)
+                               dropout_key=dropout_key, bias=bias)
         return self.to_out(out.reshape(b, nq, -1).astype(self.matmul_dtype)).astype(jnp.float32)
 
 
@@ -389,7 +390,8 @@ class SpikeEncoder(nnx.Module):
         idx = jnp.asarray(unit, jnp.int32) * N_TOKEN_TYPES + jnp.asarray(type_, jnp.int32)
         return jnp.take(kv_table, idx, axis=0, mode="clip")
 
-    def encode_latents(self, unit, time, type_, mask, *, dropout_key=None, latent_time=None) -> jax.Array:
+    def encode_latents(self, unit, time, type_, mask, *, dropout_key=None, latent_time=None,
+                       unit_bias=None) -> jax.Array:
         """Latents before the projector, float32 ``[B, M, dim]``.
 
         Args:
@@ -397,6 +399,9 @@ class SpikeEncoder(nnx.Module):
           type_: int32 ``[B, L]`` (SPIKE/START/END); mask: bool ``[B, L]``, True = real token.
           dropout_key: PRNG key enabling dropout (training); None = deterministic (evaluation).
           latent_time: optional float ``[M]`` override of the latent timestamps (tests, other layouts).
+          unit_bias: optional float ``[B, n_units]``: each SPIKE token of unit u in row b gets the log-weight
+            ``unit_bias[b, u]`` in the cross-attention (START/END tokens 0) — the spike-rate normalisation
+            of ``data.windows.calibration_unit_bias`` (ours; None = the paper's encoder).
         """
         c = self.cfg
         # times are checked against the window unless the caller moved the latents (time-shift tests)
@@ -407,7 +412,16 @@ class SpikeEncoder(nnx.Module):
         lat = jnp.take(self.latent_emb[...], jnp.asarray(c.latent_index()), axis=0)
         lat = jnp.broadcast_to(lat[None], (b, c.n_latents, c.dim))
         kv = self.token_kv(unit, type_)
-        lat = lat + self.enc_atn(lat, lat_cs, kv, tok_cs, jnp.asarray(mask, bool), _fold(dropout_key, 0))
+        bias = None
+        if unit_bias is not None:
+            ub = jnp.asarray(unit_bias, jnp.float32)
+            if ub.ndim != 2 or ub.shape[0] != b or ub.shape[1] > c.n_units:
+                raise ValueError(f"unit_bias must be float [B, N] with B = {b} and N <= n_units = {c.n_units} (the "
+                                 f"recording's units), got {ub.shape}.")
+            ub = jnp.pad(ub, ((0, 0), (0, c.n_units - ub.shape[1])))
+            tok = jnp.take_along_axis(ub, jnp.clip(jnp.asarray(unit, jnp.int32), 0, c.n_units - 1), axis=1)
+            bias = jnp.where(jnp.asarray(type_) == SPIKE, tok, 0.0)
+        lat = lat + self.enc_atn(lat, lat_cs, kv, tok_cs, jnp.asarray(mask, bool), _fold(dropout_key, 0), bias)
         lat = lat + self.enc_ffn(lat, _fold(dropout_key, 1))
         for i, layer in enumerate(self.layers):
             lat = layer(lat, lat_cs, _fold(dropout_key, 2 + i))
@@ -419,17 +433,19 @@ class SpikeEncoder(nnx.Module):
             return latents
         return self.proj(self.proj_norm(latents)).astype(jnp.float32)
 
-    def __call__(self, unit, time, type_, mask, *, dropout_key=None, latent_time=None) -> jax.Array:
+    def __call__(self, unit, time, type_, mask, *, dropout_key=None, latent_time=None,
+                 unit_bias=None) -> jax.Array:
         """Encode a token batch: float32 ``[B, M, out_dim]`` (``[B, M, dim]`` when out_dim is None)."""
         return self.project(self.encode_latents(unit, time, type_, mask, dropout_key=dropout_key,
-                                                latent_time=latent_time))
+                                                latent_time=latent_time, unit_bias=unit_bias))
 
 
 def encode_tokens(encoder: SpikeEncoder, tokens, *, dropout_key=None) -> jax.Array:
     """Call ``encoder`` on any object with ``unit``/``time``/``type``/``mask`` fields or keys
-    (``windows.TokenBatch`` or a dict)."""
+    (``windows.TokenBatch`` or a dict); a dict's optional ``unit_bias`` [B, n_units] is passed on."""
     get = (lambda k: tokens[k]) if isinstance(tokens, dict) else (lambda k: getattr(tokens, k))
-    return encoder(get("unit"), get("time"), get("type"), get("mask"), dropout_key=dropout_key)
+    ub = tokens.get("unit_bias") if isinstance(tokens, dict) else None
+    return encoder(get("unit"), get("time"), get("type"), get("mask"), dropout_key=dropout_key, unit_bias=ub)
 
 
 def count_params(module: nnx.Module) -> int:

@@ -85,6 +85,7 @@ def rotary_attention(
     matmul_dtype=jnp.float32,
     dropout_rate: float = 0.0,
     dropout_key: jax.Array | None = None,
+    bias: jax.Array | None = None,
 ) -> jax.Array:
     """Multi-head attention with rotary time embeddings (einsum; softmax in float32).
 
@@ -98,6 +99,8 @@ def rotary_attention(
       rotate_value: rotate values by key time and de-rotate the output by query time.
       matmul_dtype: dtype of the score and value matmuls (accumulation in float32).
       dropout_rate, dropout_key: dropout on the attention weights (training only; key=None = off).
+      bias: optional float ``[B, Nk]`` added to every head's and query's score of key k (a log-weight:
+        key k's attention weight is multiplied by ``exp(bias)`` before the softmax normalises).
     Returns:
       float32 ``[B, Nq, H, Dh]``.
     """
@@ -113,6 +116,8 @@ def rotary_attention(
         kr.astype(matmul_dtype),
         preferred_element_type=jnp.float32,
     )
+    if bias is not None:
+        scores = scores + jnp.asarray(bias, jnp.float32)[:, None, None, :]
     if mask is not None:
         scores = jnp.where(mask[:, None, None, :], scores, jnp.finfo(jnp.float32).min)
     w = jax.nn.softmax(scores, axis=-1)

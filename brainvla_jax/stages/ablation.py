@@ -167,7 +167,7 @@ def scored_rollout(ctx: cache.Context, ds: str, cfg, pol: Path, enc: Path, label
         pol_m, encode, params = rollout.load_models(cfg, store, pol, enc)
         eps = build.limit_episodes(store, store.episode_ids("test"), cfg.max_test_episodes)
         raw = rollout.causal_rollout(store, eps, pol_m, encode, params, ["full"], cfg.rollout_batch, ctx.progress,
-                                     env=datasets.store_env(store, cfg))
+                                     env=datasets.store_env(store, cfg), spike_norm_s=cfg.spike_norm_s)
         res = rollout.score_rollouts(store.dataset, raw, label)["full"].to_json()
     finally:
         store.close()

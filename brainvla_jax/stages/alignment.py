@@ -59,11 +59,11 @@ def instruction_embeddings(cfg, store_path, encoder_dir, policy_dir, split: str 
         encode, params = load_encoder(encoder_dir, cfg, store)
         sums = np.zeros_like(lang)
         counts = np.zeros(len(strings), np.int64)
-        sampler = StoreSampler(store, split, batch_size, seed=seed)
+        sampler = StoreSampler(store, split, batch_size, seed=seed, spike_norm_s=cfg.spike_norm_s)
         for i in range(n_batches):
             b = sampler.batch(i, names=("instruction_id",))
             z = encode(params, jnp.asarray(b["unit"]), jnp.asarray(b["time"]), jnp.asarray(b["type"]),
-                       jnp.asarray(b["mask"]))
+                       jnp.asarray(b["mask"]), b.get("unit_bias"))
             zp = np.array(mean_over_latents(z), np.float64)
             ids = np.asarray(b["instruction_id"], np.int64)
             np.add.at(sums, ids, zp)

@@ -229,8 +229,11 @@ def poyo_batch(sampler, scale, step: int, idx: np.ndarray | None = None) -> dict
         idx = sampler.indices(step)
     b = sampler.arrays(idx, ("action", "eval_mask"))
     b.update(sampler.tokens(idx))
-    return dict(unit=b["unit"], time=b["time"], type=b["type"], mask=b["mask"],
-                target=(b["action"] / scale)[:, None, :].astype(np.float32), target_mask=b["eval_mask"][:, None])
+    out = dict(unit=b["unit"], time=b["time"], type=b["type"], mask=b["mask"],
+               target=(b["action"] / scale)[:, None, :].astype(np.float32), target_mask=b["eval_mask"][:, None])
+    if "unit_bias" in b:  # the sampler's spike-rate normalisation (cfg.spike_norm_s)
+        out["unit_bias"] = b["unit_bias"]
+    return out
 
 
 def poyo_data(store, cfg, fraction: float = 1.0, seed: int = 0, token_len: int | None = None,
@@ -243,7 +246,7 @@ def poyo_data(store, cfg, fraction: float = 1.0, seed: int = 0, token_len: int |
     from brainvla_jax.data.samples import StoreSampler
 
     bs = cfg.poyo_batch_size
-    kw = {} if token_len is None else dict(buckets=(token_len,))
+    kw = dict(spike_norm_s=cfg.spike_norm_s, **({} if token_len is None else dict(buckets=(token_len,))))
     train = StoreSampler(store, "train", bs, seed=seed, require_instruction=False, fraction=fraction,
                          subset_seed=subset_seed, **kw)
     val = StoreSampler(store, "val", bs, seed=1, require_instruction=False, **kw)
@@ -285,7 +288,7 @@ def _poyo_predict(cfg, store: EpisodeStore, test_sessions, run_dir: Path, progre
                                 log_path=str(run_dir / "log.csv"), progress=progress)
     run_dir.mkdir(parents=True, exist_ok=True)
     model, _ = poyo.train_poyo(data.batch, data.val_batches, tcfg)
-    fwd = jax.jit(lambda u, t, ty, m: model(u, t, ty, m))
+    fwd = jax.jit(lambda u, t, ty, m, ub: model(u, t, ty, m, unit_bias=ub))
     preds = {}
     for s in test_sessions:
         sp = store.session_spikes(s)
@@ -301,7 +304,9 @@ def _poyo_predict(cfg, store: EpisodeStore, test_sessions, run_dir: Path, progre
             tb = windows.tokenize_windows(sp.spike_times, sp.spike_units, store.n_units, te, min_len=L, buckets=(L,))
             n = len(te)
             pad = lambda x: np.concatenate([x, np.repeat(x[-1:], 256 - n, 0)]) if n < 256 else x
-            y = np.asarray(fwd(pad(tb.unit), pad(tb.time), pad(tb.type), pad(tb.mask)))[:n, -1, :]
+            ub = None if not cfg.spike_norm_s else pad(windows.running_unit_bias(
+                sp.spike_times, sp.spike_units, store.n_units, te, windows.session_start(sp.bin_end), cfg.spike_norm_s))
+            y = np.asarray(fwd(pad(tb.unit), pad(tb.time), pad(tb.type), pad(tb.mask), ub))[:n, -1, :]
             out[bb] = y * scale
         preds[s] = out
     return preds

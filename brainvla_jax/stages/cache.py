@@ -371,7 +371,7 @@ def ensure_rollouts(ctx: Context, ds: str, variants: Sequence[str] = ("full",), 
             env = datasets.store_env(store, cfg)
             order = [m for m in MODALITIES if m in missing]
             raw = rollout.causal_rollout(store, eps, frozen_policy, encode, enc_params, order, cfg.rollout_batch,
-                                         ctx.progress, env=env)
+                                         ctx.progress, env=env, spike_norm_s=cfg.spike_norm_s)
             for name, r in rollout.score_rollouts(store.dataset, raw, label).items():
                 episodes, o = raw[name]
                 d = r.to_json()

@@ -99,7 +99,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     state, ecfg = _encoder_state(cfg, store, out_dim, cfg.stage_c_lr)
     if init_from is not None:
         state = _warm_start(state, init_from, out_dim)
-    sampler = StoreSampler(store, "train", cfg.stage_c_batch, seed=1, fraction=fraction, subset_seed=fraction_seed)
+    sampler = StoreSampler(store, "train", cfg.stage_c_batch, seed=1, fraction=fraction, subset_seed=fraction_seed,
+                           spike_norm_s=cfg.spike_norm_s)
     frames = FrameRenderer(datasets.store_env(store, cfg), crop=True)
     val_batches = _stage_c_val_batches(cfg, store, objective, frames, policy.vision_tokens)
     validate = _stage_c_validate_fn(cfg, objective, state, policy, lang, val_batches) if val_batches else None
@@ -122,6 +123,8 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     outputs.write_json(out / "encoder.json", dict(preset=cfg.encoder, out_dim=out_dim, n_units=ecfg.n_units,
                                                   objective=objective, steps=int(state.step), policy=str(policy_dir),
                                                   best_step=hist.best_step, best_val_loss=hist.best_value,
+                                                  # only when on: a record of the paper's encoder is unchanged
+                                                  **({"spike_norm_s": cfg.spike_norm_s} if cfg.spike_norm_s else {}),
                                                   # only when warm-started: a fresh run's record is unchanged
                                                   **({} if init_from is None else {"init_from": str(init_from)})),
                        lock=False)
@@ -186,8 +189,11 @@ def _stage_c_step_fn(cfg, objective: str, state, policy, frames, lang):
 
     def enc_inputs(b):
         ids = jnp.asarray(b["instruction_id"], jnp.int32)
-        return dict(unit=jnp.asarray(b["unit"]), time=jnp.asarray(b["time"]), type=jnp.asarray(b["type"]),
-                    mask=jnp.asarray(b["mask"]), instruction_ids=ids, z_lang=lang[ids])
+        d = dict(unit=jnp.asarray(b["unit"]), time=jnp.asarray(b["time"]), type=jnp.asarray(b["type"]),
+                 mask=jnp.asarray(b["mask"]), instruction_ids=ids, z_lang=lang[ids])
+        if "unit_bias" in b:  # cfg.spike_norm_s > 0
+            d["unit_bias"] = jnp.asarray(b["unit_bias"])
+        return d
 
     if objective == "align":
         jstep = jax.jit(make_encoder_step("align"))
@@ -205,7 +211,8 @@ def _stage_c_step_fn(cfg, objective: str, state, policy, frames, lang):
 
     def enc_apply(params, b):
         model = nnx.merge(graphdef, params, frozen)
-        return model.encoder(b["unit"], b["time"], b["type"], b["mask"], dropout_key=b["key"])
+        return model.encoder(b["unit"], b["time"], b["type"], b["mask"], dropout_key=b["key"],
+                             unit_bias=b.get("unit_bias"))
 
     def align_fn(params, z, b):
         model = nnx.merge(graphdef, params, frozen)
@@ -237,7 +244,7 @@ def _stage_c_val_batches(cfg, store: EpisodeStore, objective: str, frames, visio
 
     val_batches = []
     try:
-        vs = StoreSampler(store, "val", cfg.stage_c_batch, seed=2)
+        vs = StoreSampler(store, "val", cfg.stage_c_batch, seed=2, spike_norm_s=cfg.spike_norm_s)
         val_batches = [vs.batch(i, names=_SAMPLE_NAMES) for i in range(cfg.stage_c_val_batches)]
         if objective != "align":  # the validation frames are fixed: render them once
             for vb in val_batches:
@@ -266,7 +273,7 @@ def _stage_c_validate_fn(cfg, objective: str, state, policy, lang, val_batches: 
         for vb in val_batches:
             ids = jnp.asarray(vb["instruction_id"], jnp.int32)
             z = model.encoder(jnp.asarray(vb["unit"]), jnp.asarray(vb["time"]), jnp.asarray(vb["type"]),
-                              jnp.asarray(vb["mask"]))
+                              jnp.asarray(vb["mask"]), unit_bias=vb.get("unit_bias"))
             la = float(multi_positive_contrastive_loss(mean_over_latents(z), lang[ids], ids, model.logit_scale()))
             if objective == "align":
                 tot.append(la)
@@ -400,11 +407,12 @@ def instruction_retrieval(cfg, store_path, encoder_dir, policy_dir, split: str =
     lang = np.array(policy.language_targets(strings), np.float32)
     lang /= np.linalg.norm(lang, axis=1, keepdims=True) + 1e-12
     encode, params = load_encoder(encoder_dir, cfg, store)
-    sampler = StoreSampler(store, split, batch_size, seed=seed)
+    sampler = StoreSampler(store, split, batch_size, seed=seed, spike_norm_s=cfg.spike_norm_s)
     hits1 = hits5 = n = 0
     for i in range(n_batches):
         b = sampler.batch(i, names=("instruction_id",))
-        z = encode(params, jnp.asarray(b["unit"]), jnp.asarray(b["time"]), jnp.asarray(b["type"]), jnp.asarray(b["mask"]))
+        z = encode(params, jnp.asarray(b["unit"]), jnp.asarray(b["time"]), jnp.asarray(b["type"]), jnp.asarray(b["mask"]),
+                   b.get("unit_bias"))
         zn = np.array(mean_over_latents(z), np.float32)
         zn /= np.linalg.norm(zn, axis=1, keepdims=True) + 1e-12
         order = np.argsort(-(zn @ lang.T), axis=1)
@@ -417,12 +425,21 @@ def instruction_retrieval(cfg, store_path, encoder_dir, policy_dir, split: str =
 
 
 def load_encoder(enc_dir, cfg, store: EpisodeStore, which: str = "best"):
-    """(encode_fn(params, unit, time, type, mask) -> Z, params) from a stage C run directory."""
+    """(encode_fn(params, unit, time, type, mask, unit_bias=None) -> Z, params) from a stage C run directory.
+
+    ``cfg.spike_norm_s`` must be the one the encoder was trained with (its ``encoder.json``): the callers build
+    the spike-rate normalisation of the windows from the config, and an encoder read with another would see
+    inputs it was not trained on."""
     from flax import nnx
 
     from brainvla_jax.train.checkpoint import Checkpointer
 
     meta = json.loads((Path(enc_dir) / "encoder.json").read_text())
+    trained = float(meta.get("spike_norm_s", 0.0))
+    if float(cfg.spike_norm_s) != trained:
+        raise ValueError(f"encoder {enc_dir} was trained with spike_norm_s={trained:g} (encoder.json), but the config "
+                         f"has spike_norm_s={cfg.spike_norm_s:g}: evaluate it with the config it was trained with "
+                         f"(dataclasses.replace(cfg, spike_norm_s={trained:g})).")
     state, _ = _encoder_state(cfg, store, meta["out_dim"], 1e-3)
     d = Path(enc_dir) / "ckpt_best"
     if which != "best" or not d.exists() or Checkpointer(d).latest_step() is None:
@@ -430,7 +447,7 @@ def load_encoder(enc_dir, cfg, store: EpisodeStore, which: str = "best"):
     state, _ = Checkpointer(d).restore(like=state)
     graphdef, frozen = state.graphdef, state.frozen
 
-    def encode(params, unit, time, typ, mask):
-        return nnx.merge(graphdef, params, frozen).encoder(unit, time, typ, mask)
+    def encode(params, unit, time, typ, mask, unit_bias=None):
+        return nnx.merge(graphdef, params, frozen).encoder(unit, time, typ, mask, unit_bias=unit_bias)
 
     return encode, state.params

@@ -19,11 +19,13 @@ from brainvla_jax.stages.policy import load_trained_policy
 
 
 def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, enc_params=None,
-                   modalities=("full",), batch_size: int = 64, progress: bool = True, env: envs.Env | None = None):
+                   modalities=("full",), batch_size: int = 64, progress: bool = True, env: envs.Env | None = None,
+                   spike_norm_s: float = 0.0):
     """Roll out ``policy`` (host-called, e.g. TorchVLAPolicy) on episodes ``eps`` for each modality variant.
 
     All variants of all episodes run in the same batched passes (episodes are replicated per variant and the
-    modality flags ride along in the batch). Returns {variant: (episodes, rollout output dict)} with numpy
+    modality flags ride along in the batch). ``spike_norm_s``: the encoder's spike-rate normalisation
+    (``PipelineConfig.spike_norm_s``, as it was trained; only read with an encoder). Returns {variant: (episodes, rollout output dict)} with numpy
     arrays trimmed to the real episodes.
     """
     from brainvla_jax import rollout
@@ -52,7 +54,8 @@ def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, en
         chunk_items = items[bi * batch_size:(bi + 1) * batch_size]
         batch, _ = rollout.pack_episodes([e for _, e in chunk_items], spikes, env.make_init,
                                          flags=flags_all[bi * batch_size:(bi + 1) * batch_size],
-                                         max_spikes=max_spikes)
+                                         max_spikes=max_spikes, n_units=store.n_units,
+                                         spike_norm_s=spike_norm_s if encode is not None else 0.0)
         batch, n_real = rollout.pad_batch(batch, batch_size if n_batches > 1 else 1)
         o = run(policy, enc_params, env.params, rollout.shard_batch(batch, None), progress=progress)
         outs.append(jax_tree_numpy(o, n_real))
@@ -119,7 +122,8 @@ def rollout_report(cfg, store_path, policy_dir, encoder_dir, out, split="test", 
     eps = limit_episodes(store, store.episode_ids(split), cfg.max_test_episodes)
     t0 = time.time()
     env = datasets.store_env(store, cfg)
-    results = causal_rollout(store, eps, policy, encode, enc_params, mods, cfg.rollout_batch, progress, env=env)
+    results = causal_rollout(store, eps, policy, encode, enc_params, mods, cfg.rollout_batch, progress, env=env,
+                             spike_norm_s=cfg.spike_norm_s)
     elapsed = time.time() - t0
     label = method or ("BrainVLA" if encoder_dir is not None else "Oracle (language)")
     full = score_rollouts(store.dataset, results, label)

@@ -66,7 +66,7 @@ def train_and_score(cell, store_path, d: Path, base=None, progress: bool = False
     try:
         p, encode, params = rollout.load_models(cfg, store, pol, enc)
         raw = rollout.causal_rollout(store, test_episodes(store, cfg), p, encode, params, ["full"], cfg.rollout_batch,
-                                     progress, env=datasets.store_env(store, cfg))
+                                     progress, env=datasets.store_env(store, cfg), spike_norm_s=cfg.spike_norm_s)
         res = rollout.score_rollouts(store.dataset, raw, "BrainVLA")["full"]
     finally:
         store.close()

@@ -23,9 +23,9 @@ class MLPDecoder(nnx.Module):
         self.l1 = nnx.Linear(e.dim, e.dim, rngs=rngs)
         self.l2 = nnx.Linear(e.dim, cfg.out_dim, rngs=rngs)
 
-    def __call__(self, unit, time, type_, mask, *, query_time=None, dropout_key=None) -> jax.Array:
+    def __call__(self, unit, time, type_, mask, *, query_time=None, dropout_key=None, unit_bias=None) -> jax.Array:
         del query_time
-        lat = self.encoder.encode_latents(unit, time, type_, mask, dropout_key=dropout_key)
+        lat = self.encoder.encode_latents(unit, time, type_, mask, dropout_key=dropout_key, unit_bias=unit_bias)
         h = jax.nn.gelu(self.l1(jnp.mean(lat.astype(jnp.float32), axis=1)))
         return self.l2(h)[:, None, :].astype(jnp.float32)
 
@@ -42,4 +42,4 @@ def fit_decode_group(store, cfg, cells, eps, mesh=None, progress: bool = False) 
                                            progress=progress)
     k = int(jax.tree.leaves(states)[0].shape[0])
     scales = np.stack([d.scale for d in data] + [data[0].scale] * (k - len(data)))
-    return trainers.poyo_decode(store, eps, trainers.poyo_forward(states, mesh), scales)
+    return trainers.poyo_decode(store, eps, trainers.poyo_forward(states, mesh), scales, spike_norm_s=cfg.spike_norm_s)

@@ -104,7 +104,8 @@ def run_group_jax(store, cells: Sequence[Cell], sr: bool, mesh=None, progress: b
         L = trainers.poyo_token_len(store, cfg)
         states, data = trainers.poyo_fit_group(store, cfg, cells, mesh=mesh, token_len=L, progress=progress)
         scales = np.stack([d.scale for d in data] + [data[0].scale] * (_lead(states) - len(data)))
-        preds = trainers.poyo_decode(store, eps, trainers.poyo_forward(states, mesh), scales)
+        preds = trainers.poyo_decode(store, eps, trainers.poyo_forward(states, mesh), scales,
+                                     spike_norm_s=cfg.spike_norm_s)
     elif variant == "lstm":
         d = lstm_cells.lstm_data(store, cfg)
         params, graphdef, ym, ys = lstm_cells.lstm_fit_group(d, cfg, cells, mesh=mesh, progress=progress)

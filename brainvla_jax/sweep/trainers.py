@@ -32,6 +32,11 @@ from brainvla_jax.stages.baselines import POYOData, poyo_batch, poyo_data, poyo_
 TOKEN_KEYS = ("unit", "time", "type", "mask")
 
 
+def _tok_call(model, tok):
+    """``model`` on a token dict; its ``unit_bias`` (the spike-rate normalisation, when on) passed along."""
+    return model(*(tok[k] for k in TOKEN_KEYS), unit_bias=tok.get("unit_bias"))
+
+
 # ------------------------------------------------------------------------------------------------------------
 # shared helpers
 
@@ -127,7 +132,7 @@ def poyo_fit_sequential(store, cfg, fraction: float, seed: int, token_len: int |
 
 
 def _poyo_eval_sse(state, shared, per_cell):
-    pred = state.model()(*(shared[k] for k in TOKEN_KEYS))
+    pred = _tok_call(state.model(), shared)
     err = (pred - per_cell["target"]) ** 2
     m = jnp.broadcast_to(per_cell["target_mask"].astype(jnp.float32)[..., None], err.shape)
     return jnp.sum(err * m), jnp.sum(m)
@@ -172,13 +177,13 @@ def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None
     stop = engine.EarlyStopping(Kp, t0.patience)
     active = np.array([True] * K + [False] * (Kp - K))
     # validation: the shared tokens are the same val windows for every cell (val sampler seed 1); targets per cell
-    val_shared = [{k: vb[k] for k in TOKEN_KEYS} for vb in data[0].val_batches]
+    val_shared = [{k: vb[k] for k in TOKEN_KEYS + ("unit_bias",) if k in vb} for vb in data[0].val_batches]
     val_cell = [{"target": np.stack(pad([d.val_batches[i]["target"] for d in data])),
                  "target_mask": np.stack(pad([d.val_batches[i]["target_mask"] for d in data]))}
                 for i in range(len(val_shared))]
     samplers = pad([d.sampler for d in data])
     scales = pad([d.scale for d in data])
-    full = _full_sampler(store, cfg.poyo_batch_size, token_len or samplers[0].token_len)
+    full = _full_sampler(store, cfg.poyo_batch_size, token_len or samplers[0].token_len, cfg.spike_norm_s)
     bar = engine.progress_bar(t0.total_steps, f"{cells[0].variant} x{K} cells", "step", progress)
     for s in range(t0.total_steps):
         if not active.any():
@@ -212,10 +217,11 @@ def poyo_fit_group(store, cfg, cells: Sequence, mesh=None, token_len: int | None
     return final, data
 
 
-def _full_sampler(store, bs, token_len):
+def _full_sampler(store, bs, token_len, spike_norm_s: float = 0.0):
     from brainvla_jax.data.samples import StoreSampler
 
-    return StoreSampler(store, "train", bs, require_instruction=False, buckets=(token_len,))
+    return StoreSampler(store, "train", bs, require_instruction=False, buckets=(token_len,),
+                        spike_norm_s=spike_norm_s)
 
 
 def poyo_plan(store, cfg, cell) -> tuple:
@@ -231,8 +237,10 @@ def poyo_plan(store, cfg, cell) -> tuple:
     return (cfg.poyo_steps,) if cfg.poyo_steps is not None else (cfg.baseline_epochs * spe, spe)
 
 
-def poyo_decode(store, eps: np.ndarray, forward, scales: np.ndarray, chunk: int = 256) -> list[dict]:
-    """Decode the bins of the test episodes ``eps`` for K cells at once (``_poyo_predict``'s tokenization).
+def poyo_decode(store, eps: np.ndarray, forward, scales: np.ndarray, chunk: int = 256,
+                spike_norm_s: float = 0.0) -> list[dict]:
+    """Decode the bins of the test episodes ``eps`` for K cells at once (``_poyo_predict``'s tokenization;
+    ``spike_norm_s`` > 0: with each window's ``windows.running_unit_bias``, as the cells trained).
 
     forward(tokens) -> float32 [K, b, Q, D] (last query read); scales [K, D]. Returns per cell
     ``{session: float32 [T, D]}`` (NaN outside the decoded bins)."""
@@ -255,7 +263,12 @@ def poyo_decode(store, eps: np.ndarray, forward, scales: np.ndarray, chunk: int 
                                           buckets=(L,))
             n = len(bb)
             pad = lambda x: np.concatenate([x, np.repeat(x[-1:], chunk - n, 0)]) if n < chunk else x
-            y = np.asarray(forward({k: pad(getattr(tb, k)) for k in TOKEN_KEYS}))[:, :n, -1, :]
+            tok = {k: pad(getattr(tb, k)) for k in TOKEN_KEYS}
+            if spike_norm_s:
+                tok["unit_bias"] = pad(windows.running_unit_bias(sp.spike_times, sp.spike_units, store.n_units,
+                                                                 sp.bin_end[bb], windows.session_start(sp.bin_end),
+                                                                 spike_norm_s))
+            y = np.asarray(forward(tok))[:, :n, -1, :]
             res[:, bb] = y * scales[:, None, :]
         for c in range(K):
             out[c][s] = res[c]
@@ -265,7 +278,7 @@ def poyo_decode(store, eps: np.ndarray, forward, scales: np.ndarray, chunk: int 
 def poyo_forward(states, mesh):
     """forward(tokens) -> float32 [K, b, Q, D] of every stacked POYO state (vmapped, jitted once)."""
     _, repl = _shardings(mesh)
-    fwd = jax.jit(lambda st, tok: jax.vmap(lambda s: s.model()(*(tok[k] for k in TOKEN_KEYS)))(st))
+    fwd = jax.jit(lambda st, tok: jax.vmap(lambda s: _tok_call(s.model(), tok))(st))
     return lambda tok: fwd(states, jax.device_put(tok, repl))
 
 
