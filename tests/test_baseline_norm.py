@@ -57,10 +57,12 @@ def test_session_norm_is_not_causal(data):
 
 
 def test_presets_normalise_causally():
-    """The paper presets: pooled training statistics (the default); the CPU presets: each test session's
-    calibration block, the binned counterpart of their spike encoders' spike-rate normalisation (config.py)."""
-    assert get_pipeline("paper-d2").baseline_norm == "train" and get_pipeline("paper-d2").spike_norm_s == 0
-    for name in ("tiny-d1", "tiny-d2", "small-d1", "small-d2"):
+    """The paper presets and the D2 CPU presets: pooled training statistics and raw spike tokens (the paper); the
+    D1 CPU presets: each test session's calibration block for the binned baselines, the counterpart of their spike
+    encoders' spike-rate normalisation (config.py)."""
+    for name in ("paper-d1", "paper-d2", "tiny-d2", "small-d2"):
+        assert get_pipeline(name).baseline_norm == "train" and get_pipeline(name).spike_norm_s == 0
+    for name in ("tiny-d1", "small-d1"):
         assert get_pipeline(name).baseline_norm == "calibration" and get_pipeline(name).spike_norm_s == 30.0
     with pytest.raises(ValueError, match="baseline_norm"):
         dataclasses.replace(get_pipeline("debug"), baseline_norm="test")

@@ -17,7 +17,6 @@ held-out evaluation data exist only on EvalAI, so ``--split held_out`` here stre
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import os
 import warnings
@@ -300,8 +299,8 @@ def falcon_eval(decoder: str, data: str | Path, split: str, dataset: str = "h1",
             sp = splits.discover(data, dataset)
         if not sp.train:
             raise ValueError(f"no held-in calib training files of {dataset} under {data}.")
-        # the FALCON streaming decoders are the paper's: raw spike tokens (and pooled training z-scores, as
-        # streaming always does) — the CPU presets' spike-rate normalisation is not implemented there (ours)
+        # FALCON's streaming decoders keep its protocol: pooled training z-scores (streaming reads no baseline_norm)
+        # and raw spike tokens — the CPU presets' spike-rate normalisation is not implemented there (ours)
         cfg = dataclasses.replace(get_pipeline(preset), spike_norm_s=0.0)
         stream = streaming.fit_stream(decoder, session_dicts(sp.train), session_dicts(sp.val), cfg, progress=progress)
         dec = DECODERS[decoder](stream, dataset, batch_size)
