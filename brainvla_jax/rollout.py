@@ -83,8 +83,9 @@ def pack_episodes(episodes: list[dict], spikes_by_session: dict[str, Any], make_
     episodes: dicts from ``EpisodeStore.episode``; spikes_by_session: ``SessionSpikes`` per session id;
     make_init: episode dict -> env init pytree (numpy leaves); spike_norm_s > 0: each query's
     ``windows.running_unit_bias`` over that many seconds of the session's past, for ``n_units`` units (the
-    recorded spikes do not depend on the policy, so it is computed here, once). Returns (batch, max_window_spikes): the largest
-    number of spikes any single window holds — the static ``max_spikes`` of the on-device tokeniser, bucketed.
+    recorded spikes do not depend on the policy, so it is computed here, once). Returns (batch,
+    max_window_spikes): the largest number of spikes any single window holds — the static ``max_spikes`` of the
+    on-device tokeniser, bucketed.
     """
     E = len(episodes)
     if E == 0:

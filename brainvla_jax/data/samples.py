@@ -124,6 +124,7 @@ class StoreSampler:
         self.n_units = store.n_units
         self.token_len = windows.bucket_length(mx + 2 * self.n_units, buckets)
         self.spike_norm_s = float(spike_norm_s)  # causal spike-rate normalisation (ours; 0 = off, the paper)
+        self._unit_index: dict[int, tuple] = {}
 
     def __len__(self) -> int:
         return len(self.data.rows)
@@ -148,9 +149,11 @@ class StoreSampler:
             out["unit"][sel], out["time"][sel] = tb.unit, tb.time
             out["type"][sel], out["mask"][sel] = tb.type, tb.mask
             if self.spike_norm_s > 0:
+                if s not in self._unit_index:  # the session's spikes grouped by unit, once
+                    self._unit_index[s] = windows.unit_spike_index(sp.spike_times, sp.spike_units, self.n_units)
                 out.setdefault("unit_bias", np.zeros((B, self.n_units), np.float32))[sel] = windows.running_unit_bias(
-                    sp.spike_times, sp.spike_units, self.n_units, self.data.t_end[idx[sel]], windows.session_start(sp.bin_end),
-                    self.spike_norm_s)
+                    sp.spike_times, sp.spike_units, self.n_units, self.data.t_end[idx[sel]],
+                    windows.session_start(sp.bin_end), self.spike_norm_s, index=self._unit_index[s])
         return out
 
     def arrays(self, idx: np.ndarray, names=("pose", "chunk", "chunk_mask", "instruction_id", "action", "qpos",

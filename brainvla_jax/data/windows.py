@@ -217,8 +217,17 @@ RATE_FLOOR_HZ = 1.0
 REFERENCE_RATE_HZ = 10.0
 
 
+def unit_spike_index(spike_times, spike_units, n_units: int) -> tuple[np.ndarray, np.ndarray]:
+    """One session's spike times grouped by unit (time-sorted within each) and the group offsets ``[n_units + 1]``:
+    unit u's spikes are ``times[first[u]:first[u + 1]]`` (the index :func:`running_unit_bias` counts in; build it
+    once per session where many queries are counted)."""
+    st, su = _check_spikes(spike_times, spike_units, n_units, validate=False)
+    order = np.argsort(su, kind="stable")
+    return st[order], np.searchsorted(su[order], np.arange(n_units + 1))
+
+
 def running_unit_bias(spike_times, spike_units, n_units: int, t_end, t_start: float, history_s: float,
-                      floor_hz: float = RATE_FLOOR_HZ, window: float = 1.0) -> np.ndarray:
+                      floor_hz: float = RATE_FLOOR_HZ, window: float = 1.0, index=None) -> np.ndarray:
     """Causal spike-rate normalisation of the spike encoder (ours): per-query, per-unit attention log-weights.
 
     For a query ending at ``t_end``, r_u is unit u's rate over the last ``history_s`` seconds,
@@ -231,7 +240,8 @@ def running_unit_bias(spike_times, spike_units, n_units: int, t_end, t_start: fl
 
     Args:
       spike_times, spike_units: one session's sorted spikes; n_units: its units.
-      t_end: float [Q] query window ends (s). Returns float32 [Q, n_units].
+      t_end: float [Q] query window ends (s). index: :func:`unit_spike_index` of these spikes (None: built here).
+      Returns float32 [Q, n_units].
 
     >>> st, su = np.array([0.1, 0.2, 0.3, 0.4, 0.5]), np.array([0, 0, 0, 0, 1])
     >>> [round(float(x), 3) for x in running_unit_bias(st, su, 2, [1.0], 0.0, 30.0)[0]]  # 4 Hz; 1 Hz
@@ -241,13 +251,10 @@ def running_unit_bias(spike_times, spike_units, n_units: int, t_end, t_start: fl
         raise ValueError(f"spike-rate normalisation history must be >= the window ({window} s), got {history_s!r}.")
     if not floor_hz > 0:
         raise ValueError(f"rate floor must be > 0 Hz, got {floor_hz!r}.")
-    st, su = _check_spikes(spike_times, spike_units, n_units, validate=False)
     te = np.asarray(t_end, np.float64).reshape(-1)
     lo_t = np.maximum(float(t_start), te - history_s)
     dur = np.maximum(te - lo_t, window)
-    order = np.argsort(su, kind="stable")  # spikes grouped by unit, time-sorted within a unit
-    first = np.searchsorted(su[order], np.arange(n_units + 1))
-    ts = st[order]
+    ts, first = unit_spike_index(spike_times, spike_units, n_units) if index is None else index
     count = np.empty((te.size, n_units), np.float64)
     for u in range(n_units):
         tu = ts[first[u]:first[u + 1]]
