@@ -212,34 +212,43 @@ def test_stage_c_checkpoints_written_before_the_one_loop_resume_their_early_stop
     assert Checkpointer(tmp_path / "ckpt").restore(state, 6)[1]["objective"] == "both"
 
 
-def test_stage_c_init_from_starts_from_the_given_encoder(debug_stores, debug_policy_m2, tmp_path, monkeypatch):
-    """Staged training's second phase (``stage_c(init_from=...)``): its first step gets the encoder parameters
-    of the finished run it warm-starts from (not a fresh initialisation), and its fingerprint names that run."""
-    import json
+class _Stop(Exception):
+    pass
 
+
+def _first_stage_c_step(monkeypatch, run) -> dict:
+    """Run ``run()`` (a stage C with the action objective) up to its first step: {"params", "batch"} that step
+    got (``vla_bridge.train.make_stage_c_step`` replaced by a spy that stops there)."""
     import vla_bridge.train as vt
 
-    from brainvla_jax.data.episodes import EpisodeStore
-
-    cfg = get_pipeline("debug-d2")
-    a = tmp_path / "align"
-    encoder_stage.stage_c(cfg, debug_stores["m2"], a, debug_policy_m2, objective="align", steps=1, progress=False)
     got = {}
-
-    class _Stop(Exception):
-        pass
 
     def spy(*args, **kw):
         def step(params, opt_state, batch):
-            got["params"] = params
+            got.update(params=params, batch=batch)
             raise _Stop
 
         return step
 
     monkeypatch.setattr(vt, "make_stage_c_step", spy)
     with pytest.raises(_Stop):
-        encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / "warm", debug_policy_m2, objective="both", steps=1,
-                              progress=False, init_from=a)
+        run()
+    return got
+
+
+def test_stage_c_init_from_starts_from_the_given_encoder(debug_stores, debug_policy_m2, tmp_path, monkeypatch):
+    """Staged training's second phase (``stage_c(init_from=...)``): its first step gets the encoder parameters
+    of the finished run it warm-starts from (not a fresh initialisation), and its fingerprint names that run."""
+    import json
+
+    from brainvla_jax.data.episodes import EpisodeStore
+
+    cfg = get_pipeline("debug-d2")
+    a = tmp_path / "align"
+    encoder_stage.stage_c(cfg, debug_stores["m2"], a, debug_policy_m2, objective="align", steps=1, progress=False)
+    got = _first_stage_c_step(monkeypatch, lambda: encoder_stage.stage_c(
+        cfg, debug_stores["m2"], tmp_path / "warm", debug_policy_m2, objective="both", steps=1, progress=False,
+        init_from=a))
     store = EpisodeStore(debug_stores["m2"])
     try:
         _, want = encoder_stage.load_encoder(a, cfg, store)
@@ -412,8 +421,6 @@ def test_stage_c_trains_on_the_spike_rate_normalisation_it_records(debug_stores,
     (an encoder read with other inputs than it was trained on)."""
     import json
 
-    import vla_bridge.train as vt
-
     from brainvla_jax.data.episodes import EpisodeStore
 
     cfg = dataclasses.replace(get_pipeline("debug-d2"), spike_norm_s=30.0)
@@ -428,21 +435,7 @@ def test_stage_c_trains_on_the_spike_rate_normalisation_it_records(debug_stores,
         n_units = store.n_units
     finally:
         store.close()
-    got = {}
-
-    class _Stop(Exception):
-        pass
-
-    def spy(*args, **kw):
-        def step(params, opt_state, batch):
-            got["batch"] = batch
-            raise _Stop
-
-        return step
-
-    monkeypatch.setattr(vt, "make_stage_c_step", spy)
-    with pytest.raises(_Stop):
-        encoder_stage.stage_c(cfg, debug_stores["m2"], tmp_path / "both", debug_policy_m2, objective="both", steps=1,
-                              progress=False)
+    got = _first_stage_c_step(monkeypatch, lambda: encoder_stage.stage_c(
+        cfg, debug_stores["m2"], tmp_path / "both", debug_policy_m2, objective="both", steps=1, progress=False))
     ub = np.asarray(got["batch"]["unit_bias"])
     assert ub.shape == (cfg.stage_c_batch, n_units) and np.isfinite(ub).all() and np.ptp(ub) > 0
