@@ -106,7 +106,7 @@ class PipelineConfig:
     stage_c_unit_swap: float = 0.0
     # (ours) causal spike-rate normalisation of the spike encoders' inputs — BrainVLA's stage C, retrieval and
     # rollouts, and the POYO baseline (data.windows.running_unit_bias; docs/method.md "Session 2026-12-22 (15)"):
-    # each unit's rate over this many seconds of the session's own past; its spikes weigh 1 / rate in the
+    # each unit's rate over this many seconds of the session's own past; its spikes weigh 10 Hz / rate in the
     # cross-attention, so gain and baseline drift between sessions cancel. 0 = off (the paper's raw tokens)
     spike_norm_s: float = dataclasses.field(default=0.0, metadata=OMIT_AT_DEFAULT)
     ckpt_every: int = 500

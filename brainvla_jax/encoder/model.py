@@ -401,7 +401,7 @@ class SpikeEncoder(nnx.Module):
           latent_time: optional float ``[M]`` override of the latent timestamps (tests, other layouts).
           unit_bias: optional float ``[B, n_units]``: each SPIKE token of unit u in row b gets the log-weight
             ``unit_bias[b, u]`` in the cross-attention (START/END tokens 0) — the spike-rate normalisation
-            of ``data.windows.calibration_unit_bias`` (ours; None = the paper's encoder).
+            of ``data.windows.running_unit_bias`` (ours; None = the paper's encoder).
         """
         c = self.cfg
         # times are checked against the window unless the caller moved the latents (time-shift tests)

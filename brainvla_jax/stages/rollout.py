@@ -25,8 +25,8 @@ def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, en
 
     All variants of all episodes run in the same batched passes (episodes are replicated per variant and the
     modality flags ride along in the batch). ``spike_norm_s``: the encoder's spike-rate normalisation
-    (``PipelineConfig.spike_norm_s``, as it was trained; only read with an encoder). Returns {variant: (episodes, rollout output dict)} with numpy
-    arrays trimmed to the real episodes.
+    (``PipelineConfig.spike_norm_s``, as it was trained; only read with an encoder). Returns {variant:
+    (episodes, rollout output dict)} with numpy arrays trimmed to the real episodes.
     """
     from brainvla_jax import rollout
     from brainvla_jax.policy import get_modality
