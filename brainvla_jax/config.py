@@ -177,9 +177,8 @@ class PipelineConfig:
         spike-rate normalisation (paths that do not implement it yet)."""
         if self.spike_norm_s:
             raise NotImplementedError(f"{where} does not implement the spike-rate normalisation (spike_norm_s="
-                                      f"{self.spike_norm_s:g}): use a config with "
-                                      f"spike_norm_s=0 — dataclasses.replace(cfg, spike_norm_s=0.0) — and an encoder "
-                                      f"trained with it.")
+                                      f"{self.spike_norm_s:g}): use a config with spike_norm_s=0 — "
+                                      f"dataclasses.replace(cfg, spike_norm_s=0.0) — and an encoder trained with it.")
 
     @property
     def spec(self) -> datasets.DatasetSpec:
