@@ -97,7 +97,7 @@ def pack_episodes(episodes: list[dict], spikes_by_session: dict[str, Any], make_
     # the padded queries run on masked bins and cost at most 7 extra policy calls)
     Q = max(min_queries, int(np.ceil(int(np.ceil(lengths.max() / chunk)) / 8.0)) * 8)
     t_end = np.zeros((E, Q), np.float64)
-    per_ep_spikes, max_win, unit_bias = [], 0, []
+    per_ep_spikes, max_win, unit_bias, unit_index = [], 0, [], {}
     for i, e in enumerate(episodes):
         sp = spikes_by_session[e["session"]]
         start = int(e["start_bin"])
@@ -115,8 +115,11 @@ def pack_episodes(episodes: list[dict], spikes_by_session: dict[str, Any], make_
         per_ep_spikes.append((st - base, su))
         t_end[i] = te - base
         if spike_norm_s > 0:
+            if e["session"] not in unit_index:  # the session's spikes grouped by unit, once
+                unit_index[e["session"]] = windows.unit_spike_index(sp.spike_times, sp.spike_units, n_units)
             unit_bias.append(windows.running_unit_bias(sp.spike_times, sp.spike_units, n_units, te,
-                                                       windows.session_start(sp.bin_end), spike_norm_s))
+                                                       windows.session_start(sp.bin_end), spike_norm_s,
+                                                       index=unit_index[e["session"]]))
     S = bucket(max(len(s[0]) for s in per_ep_spikes) + 1)
     spike_times = np.full((E, S), np.inf, np.float32)
     spike_units = np.zeros((E, S), np.int32)

@@ -298,14 +298,16 @@ def _poyo_predict(cfg, store: EpisodeStore, test_sessions, run_dir: Path, progre
         starts, stops = store.column("episodes", "start_bin"), store.column("episodes", "stop_bin")
         bins = np.concatenate([np.arange(starts[k], stops[k]) for k in store.episode_ids(session=s)])
         L = windows.bucket_length(windows.max_window_spikes(sp.spike_times, sp.bin_end[bins]) + 2 * store.n_units)
+        ub_all = None if not cfg.spike_norm_s else windows.running_unit_bias(  # every scored bin at once
+            sp.spike_times, sp.spike_units, store.n_units, sp.bin_end[bins], windows.session_start(sp.bin_end),
+            cfg.spike_norm_s)
         for lo in range(0, len(bins), 256):
             bb = bins[lo:lo + 256]
             te = sp.bin_end[bb]
             tb = windows.tokenize_windows(sp.spike_times, sp.spike_units, store.n_units, te, min_len=L, buckets=(L,))
             n = len(te)
             pad = lambda x: np.concatenate([x, np.repeat(x[-1:], 256 - n, 0)]) if n < 256 else x
-            ub = None if not cfg.spike_norm_s else pad(windows.running_unit_bias(
-                sp.spike_times, sp.spike_units, store.n_units, te, windows.session_start(sp.bin_end), cfg.spike_norm_s))
+            ub = None if ub_all is None else pad(ub_all[lo:lo + 256])
             y = np.asarray(fwd(pad(tb.unit), pad(tb.time), pad(tb.type), pad(tb.mask), ub))[:n, -1, :]
             out[bb] = y * scale
         preds[s] = out

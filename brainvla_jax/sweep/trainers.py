@@ -257,6 +257,9 @@ def poyo_decode(store, eps: np.ndarray, forward, scales: np.ndarray, chunk: int 
         bins = np.concatenate([np.arange(starts[k], stops[k]) for k in mine])
         L = windows.bucket_length(windows.max_window_spikes(sp.spike_times, sp.bin_end[bins]) + 2 * store.n_units)
         res = np.full((K, T, D), np.nan, np.float32)
+        ub_all = None if not spike_norm_s else windows.running_unit_bias(  # every decoded bin at once
+            sp.spike_times, sp.spike_units, store.n_units, sp.bin_end[bins], windows.session_start(sp.bin_end),
+            spike_norm_s)
         for lo in range(0, len(bins), chunk):
             bb = bins[lo:lo + chunk]
             tb = windows.tokenize_windows(sp.spike_times, sp.spike_units, store.n_units, sp.bin_end[bb], min_len=L,
@@ -264,10 +267,8 @@ def poyo_decode(store, eps: np.ndarray, forward, scales: np.ndarray, chunk: int 
             n = len(bb)
             pad = lambda x: np.concatenate([x, np.repeat(x[-1:], chunk - n, 0)]) if n < chunk else x
             tok = {k: pad(getattr(tb, k)) for k in TOKEN_KEYS}
-            if spike_norm_s:
-                tok["unit_bias"] = pad(windows.running_unit_bias(sp.spike_times, sp.spike_units, store.n_units,
-                                                                 sp.bin_end[bb], windows.session_start(sp.bin_end),
-                                                                 spike_norm_s))
+            if ub_all is not None:
+                tok["unit_bias"] = pad(ub_all[lo:lo + chunk])
             y = np.asarray(forward(tok))[:, :n, -1, :]
             res[:, bb] = y * scales[:, None, :]
         for c in range(K):
