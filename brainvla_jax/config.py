@@ -142,6 +142,12 @@ class PipelineConfig:
     # stage C's training frames and in every rollout observation (the component ablation's "w/o vision"; all of
     # them go through ``envs.sim.observe_qpos`` of ``datasets.store_env(store, cfg)``)
     frames: Literal["rendered", "white"] = "rendered"
+    # The scene camera the policy sees (the paper: "front"). (ours) D1's CPU presets take "workspace": the front
+    # camera re-aimed at the board's working region with fovy 21 deg instead of 45 (envs.d1_hand), so that at the
+    # tiny presets' 112 px the hand, the item and the target get about the pixels per metre the paper's 224 px
+    # front view gives them (docs/method.md "Session 2026-12-22 (16)"); every frame of stage B, stage C and the
+    # rollouts comes from it, and the rollout refuses a policy trained on another camera
+    camera: str = dataclasses.field(default="front", metadata=OMIT_AT_DEFAULT)
 
     def __post_init__(self):
         if self.dataset not in datasets.DATASETS:
@@ -213,10 +219,11 @@ _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2,
 # the quickstart) to 2.2x (a short run alone) as many samples per second as batch 8 did in the quickstart.
 # Stage C: batch 32 (the paper's), from session 13's GPU grid (docs/method.md "Stage C's batch and lambda"): at
 # batch 8 BrainVLA's R² was 0.35 (D1) / 0.39 (D2) on the tiny policies, at batch 32 0.38 / 0.44 with the paper's
-# lambda_align 0.01; D1 takes lambda_align 0.003 (ours: R² 0.50, held-out retrieval 0.33 against 0.20-0.26), D2
-# keeps 0.01 (0.003 gave the same BrainVLA and lost its retrieval: 0.05 against 0.21-0.26). A stage-C step of
-# batch 32 costs about twice one of batch 8 on 2 cores. POYO keeps its batch of 8 (poyo_batch; it used to follow
-# stage_c_batch).
+# lambda_align 0.01. Both datasets keep the paper's lambda_align 0.01: D1 took 0.003 from session 13 to 15, but with
+# the workspace camera and the spike-rate normalisation (session 16, 5 + 6 stage Cs on the card) 0.01 lifts D1's
+# held-out retrieval from 0.33-0.42 to 0.46-0.59 with BrainVLA's R² and SR within their run-to-run spread; on D2
+# 0.003 had lost the retrieval (0.05 against 0.21-0.26). A stage-C step of batch 32 costs about twice one of
+# batch 8 on 2 cores. POYO keeps its batch of 8 (poyo_batch; it used to follow stage_c_batch).
 # Normalisation (ours; docs/method.md "Session 2026-12-22 (15)"): on D1 every row of Table 1 is normalised per
 # session, causally. The spike encoders (BrainVLA's and POYO's) weigh each spike by 10 Hz / its unit's rate over
 # the session's last 30 s (spike_norm_s), which cancels per-unit gain and baseline drift to the held-out days; the
@@ -225,14 +232,19 @@ _DEBUG = PipelineConfig("debug", "h1", "debug", "tiny", "tiny", stage_b_steps=2,
 # SR 0.10 -> 0.17 over four stage Cs per arm (every normalised run above every raw one); the Wiener filter 0.32 ->
 # 0.39, the LSTM 0.37 -> 0.56; POYO 0.36 -> 0.35. D2 keeps raw tokens and pooled statistics (_D2_CPU): there
 # BrainVLA did not move (0.42 / 0.46 -> 0.42 / 0.50) and POYO collapsed on the far test day (R² 0.45 -> -0.45).
+# Camera (ours; docs/method.md "Session 2026-12-22 (16)"): D1 renders the workspace view (PipelineConfig.camera).
+# At 112 px the front view put the whole reach of a trial inside two 14-px patches and the tiny oracle under-shot
+# every reach (Reach 0.12, Carry 0.04); the workspace view magnifies the working region 2.2x (about the pixels per
+# metre of the paper's 224-px front view) and the tiny D1 oracle's SR went 0.26 -> 0.65 on the CPU (0.30 -> 0.54-
+# 0.65 in four stage Bs on the card). D2's front view already frames the hand (oracle SR 0.96): it keeps it.
 _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=1500, stage_b_batch=32,
                        stage_b_lr=1e-3, stage_b_backbone="full", stage_b_eval_batches=4, stage_b_patience=8,
                        stage_b_loss="mse", stage_b_pool=4096, stage_b_vision_probe=1.0, stage_b_lr_schedule="cosine",
-                       stage_c_steps=1500, stage_c_batch=32, lambda_align=0.003, stage_c_lr=1e-3, stage_c_patience=8,
+                       stage_c_steps=1500, stage_c_batch=32, stage_c_lr=1e-3, stage_c_patience=8,
                        ckpt_every=100, baseline_epochs=3, lstm_hidden=64, rollout_batch=32,
                        max_test_episodes=24, render_size=128, obs_size=112,
                        baseline_steps_per_epoch=100, poyo_steps=1500, poyo_eval_every=100, poyo_batch=8,
-                       binned_baseline_epochs=30, spike_norm_s=30.0, baseline_norm="calibration")
+                       binned_baseline_epochs=30, spike_norm_s=30.0, baseline_norm="calibration", camera="workspace")
 # (ours) "small": the tiny architecture, data and every other budget, with the stage-B data and steps the tiny
 # oracle needed (docs/method.md, "Every training sample, rendered once" and "Stage B's recipe"): every training
 # sample is rendered once into the pool (stage_b_pool >= the training set; the tiny stores hold 11k / 13k) instead
@@ -246,8 +258,8 @@ _SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=3000, stage_b
 # for the words, failed wherever they were wrong. With the dropout it reads the markers (empty instruction: SR
 # 0.96, oracle 0.36 / 1.00) and BrainVLA's SR rose 0.33 -> 0.62 (15 of 24 trials). D1 keeps every instruction:
 # there the words name the task, which its frames do not show (dropout 0.5 cut D1's oracle from 0.53 / 0.29 to
-# 0.35 / 0.01). D2 keeps the paper's lambda_align and normalisation (above).
-_D2_CPU = dict(stage_b_instruction_dropout=0.5, lambda_align=0.01, spike_norm_s=0.0, baseline_norm="train")
+# 0.35 / 0.01). D2 keeps the paper's normalisation and camera (above).
+_D2_CPU = dict(stage_b_instruction_dropout=0.5, spike_norm_s=0.0, baseline_norm="train", camera="front")
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 

@@ -118,7 +118,8 @@ def store_env(store, cfg=None, **kw):
     """The typed ``envs.Env`` of a store's scene (replaces ``pipeline.StoreEnv.for_store``).
 
     store: an ``EpisodeStore`` (its ``dataset`` and ``pose_map``); cfg: a ``PipelineConfig`` whose
-    ``render_size`` / ``obs_size`` / ``frames`` are used unless given in ``kw``; kw: ``envs.make_env`` options.
+    ``render_size`` / ``obs_size`` / ``frames`` / ``camera`` are used unless given in ``kw``; kw:
+    ``envs.make_env`` options.
     """
     from brainvla_jax import envs
 
@@ -126,24 +127,34 @@ def store_env(store, cfg=None, **kw):
         kw.setdefault("render_size", cfg.render_size)
         kw.setdefault("obs_size", cfg.obs_size)
         kw.setdefault("frames", cfg.frames)
+        kw.setdefault("camera", cfg.camera)
     scene = get_dataset(store.dataset).scene
     if scene == "d1":
-        _check_d1_workspace(store)
+        _check_d1_workspace(store, kw.get("camera", "front"))
     return envs.make_env(scene, pose_map=store.pose_map, **kw)
 
 
 _CHECKED_D1: set = set()
 
 
-def _check_d1_workspace(store) -> None:
-    """Warn (once per store) when a D1 store's training states put the hand outside the front camera's view:
-    a store built before 2026-12-21, whose pose map spread the slides over their middle 90 % (the frames then
-    show no hand, item or target; ``envs.d1_pose_map.slides_out_of_view``). Rebuilding the store fixes it."""
+#: (ours) the share of a D1 store's training frames that may show the hand outside a camera other than the
+#: front one before :func:`store_env` warns (the workspace camera loses the first reach from the home position
+#: of each session's first trial: about 1 % of the synthetic frames)
+MAX_OUT_OF_VIEW = 0.10
+
+
+def _check_d1_workspace(store, camera: str = "front") -> None:
+    """Warn (once per store and camera) when a D1 store's training states put the hand outside the camera's view.
+    Front camera: a store built before 2026-12-21, whose pose map spread the slides over their middle 90 % (the
+    frames then show no hand, item or target; ``envs.d1_pose_map.slides_out_of_view``); rebuilding it fixes it.
+    Another camera (the CPU presets' "workspace"): more than :data:`MAX_OUT_OF_VIEW` of 1,000 evenly spaced
+    training frames show part of the hand outside its crop (``envs.d1_hand.hand_in_front_view`` > 1) — recorded
+    movements spread wider than the synthetic ones; use ``camera="front"``."""
     import warnings
 
-    from brainvla_jax.envs import d1_pose_map
+    from brainvla_jax.envs import d1_hand, d1_pose_map
 
-    key = getattr(store, "content_id", None) or id(store)
+    key = (getattr(store, "content_id", None) or id(store), camera)
     if key in _CHECKED_D1:
         return
     _CHECKED_D1.add(key)
@@ -151,11 +162,18 @@ def _check_d1_workspace(store) -> None:
         rows = store.training_rows("train")
         if len(rows) == 0:
             return
-        slides = store.column("bins", "qpos")[np.sort(rows)][:, :3]
+        qpos = store.column("bins", "qpos")[np.sort(rows)]
     except (KeyError, AttributeError, ValueError):  # a minimal or foreign store: nothing to check
         return
-    problem = d1_pose_map.slides_out_of_view(slides)
+    where = f"D1 store {getattr(store, 'path', '')}"
+    problem = d1_pose_map.slides_out_of_view(qpos[:, :3])
     if problem:
-        warnings.warn(f"D1 store {getattr(store, 'path', '')}: {problem}; it was built with the pose map before "
-                      "2026-12-21, whose frames show no hand, item or target. Rebuild it with `brainvla build`.",
-                      stacklevel=3)
+        warnings.warn(f"{where}: {problem}; it was built with the pose map before 2026-12-21, whose frames show no "
+                      "hand, item or target. Rebuild it with `brainvla build`.", stacklevel=3)
+    elif camera != "front":
+        pick = qpos[np.linspace(0, len(qpos) - 1, min(1000, len(qpos))).astype(int)]
+        out = float(np.mean([d1_hand.hand_in_front_view(q, camera=camera) > 1.0 for q in pick]))
+        if out > MAX_OUT_OF_VIEW:
+            warnings.warn(f"{where}: {out:.0%} of its training frames show the hand (partly) outside the {camera!r} "
+                          f"camera's view (more than {MAX_OUT_OF_VIEW:.0%}); the policy then cannot see where it is. "
+                          "Use the paper's camera: dataclasses.replace(cfg, camera='front').", stacklevel=3)

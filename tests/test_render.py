@@ -98,7 +98,7 @@ def _compare(rgb, seg, grgb, gseg):
 # ------------------------------------------------------------------ geometry vs C MuJoCo (no GL)
 
 
-@pytest.mark.parametrize("scene,camera", [("d1", "front"), ("d2", "front"), ("d2", "top")])
+@pytest.mark.parametrize("scene,camera", [("d1", "front"), ("d1", "workspace"), ("d2", "front"), ("d2", "top")])
 def test_ray_geometry_matches_mj_multiray(scene, camera):
     """Per-pixel nearest geom, depth and normal equal C MuJoCo's analytic ray casts (incl. cylinders)."""
     res = 64
@@ -218,7 +218,7 @@ def test_parity_with_mujoco_opengl_renderer(scene):
 
 
 @pytest.mark.opengl
-@pytest.mark.parametrize("scene,camera", [("d1", "closeup"), ("d2", "top"), ("d2", "closeup")])
+@pytest.mark.parametrize("scene,camera", [("d1", "closeup"), ("d1", "workspace"), ("d2", "top"), ("d2", "closeup")])
 def test_parity_other_cameras(scene, camera):
     _need_gl()
     states = jax.tree_util.tree_map(lambda x: x[:4], _states(scene))

@@ -211,6 +211,9 @@ class BrainVLADecoder(BCIDecoder):
         try:
             name = preset or {"h1": "debug", "m2": "debug-d2"}[store.dataset]
             cfg = get_pipeline(name)
+            from brainvla_jax.stages.policy import check_camera
+
+            check_camera(cfg, policy_dir, "the FALCON BrainVLA bundle")  # its scene renders cfg.camera
             policy = stages.load_frozen_policy(policy_dir, store.stats, datasets.get_dataset(store.dataset).instructions,
                                                conditioning)
             out_dim = policy.cfg.hidden_size
@@ -225,7 +228,7 @@ class BrainVLADecoder(BCIDecoder):
                 state, ecfg = encoder_stage._encoder_state(cfg, store, out_dim, 1e-3)
                 enc = state.model().encoder
             gd, p, rest = nnx.split(enc, nnx.Param, ...)
-            scene = dict(dataset=store.dataset, render_size=cfg.render_size, obs_size=cfg.obs_size, camera="front",
+            scene = dict(dataset=store.dataset, render_size=cfg.render_size, obs_size=cfg.obs_size, camera=cfg.camera,
                          mode="kinematic", pose_map=[np.asarray(x).tolist() for x in store.pose_map])
             init = _default_init(store)
             n_units = store.n_units

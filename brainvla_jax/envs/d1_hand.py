@@ -11,6 +11,11 @@ xyaxes (0.72, -1.10, 0; 0.05, 0.02, -0.99) fovy 45 and ``closeup`` (0.98, 0.58, 
 ``front`` image shows the world upside down (floor at the top); we keep the paper's axes exactly.
 
 Ours (the paper is silent; all documented here):
+  * Camera ``workspace`` (the CPU presets' D1 view, ``PipelineConfig.camera``): the front camera's position, re-aimed
+    at the board's working region (where the hand, the item and the target are after the first reach) with fovy 21
+    instead of 45 — a 2.2x zoom, so that at 112 px the working region gets about the pixels per metre the paper's
+    224-px front view gives it. The first reach of a session (from the home position) leaves its view (about 1 %
+    of the synthetic training frames; ``datasets.store_env`` warns above 10 %).
   * Hand geometry: wrist capsule, palm box, pinch cluster (index + middle capsules), scoop cluster
     (ring + little capsules), thumb capsule; the hand points along world -x towards the board; at
     roll = pi/2 the palm faces down. Fingers flex towards the palm side (+angle).
@@ -180,6 +185,7 @@ def mjcf(offsamples: int | None = None) -> str:
     <geom name="wall_right" type="box" pos="0.39 1.32 1.0" size="0.99 0.02 1.0" rgba="{c["wall_right"]}"/>
     <camera name="front" pos="1.06 0.72 1.00" xyaxes="0.72 -1.10 0 0.05 0.02 -0.99" fovy="45"/>
     <camera name="closeup" pos="0.98 0.58 1.08" xyaxes="0.64 -0.77 0 0.24 0.16 -0.96" fovy="45"/>
+    <camera name="workspace" pos="1.06 0.72 1.00" xyaxes="0.431 -0.901 -0.037 0.224 0.147 -0.963" fovy="21"/>
     <body name="board" pos="{BOARD_POS[0]} {BOARD_POS[1]} {BOARD_POS[2]}" euler="{BOARD_EULER[0]} {BOARD_EULER[1]} {BOARD_EULER[2]}">
       <geom name="board" type="box" size="{BOARD_HALF[0]} {BOARD_HALF[1]} {BOARD_HALF[2]}" rgba="{c["board"]}"/>
       <geom name="pedestal" type="box" size="0.03 0.03 0.47" pos="0 0 -0.48" rgba="{c["pedestal"]}"/>

@@ -93,7 +93,7 @@ def stage_c(cfg, store_path, out: Path, policy_dir, objective="both", steps=None
     if policy_dir is None:
         # align-only without a policy: the language targets must still come from the VLA's embeddings
         raise ValueError("stage C needs --policy: the language targets are the frozen policy's token embeddings")
-    policy = load_trained_policy(policy_dir, store)
+    policy = load_trained_policy(policy_dir, store, cfg=cfg)
     out_dim = policy.cfg.hidden_size
     lang = jnp.asarray(policy.language_targets(list(instr.instructions(store.dataset))))
     state, ecfg = _encoder_state(cfg, store, out_dim, cfg.stage_c_lr)

@@ -150,8 +150,35 @@ def _link_final(ck: Path, final: Path):
     os.replace(tmp, final)
 
 
-def load_trained_policy(policy_dir, store: EpisodeStore, conditioning="auto"):
-    """A frozen :class:`vla_bridge.policy.TorchVLAPolicy` from a stage B directory (its ``final`` if present)."""
+def trained_camera(policy_dir) -> str | None:
+    """The scene camera a stage-B run trained on: its ``record.json`` preset's ``camera`` ("front" when the
+    field is absent: the default, which records omit); None without a record (a directory not written by
+    :func:`train_policy`). ``policy_dir``: the run directory or its ``final`` / a checkpoint inside it."""
+    import json
+
+    d = Path(policy_dir)
+    for rec in (d / "record.json", d.parent / "record.json"):
+        if rec.is_file():
+            preset = json.loads(rec.read_text()).get("config", {}).get("inputs", {}).get("preset", {})
+            return str(preset.get("camera", "front"))
+    return None
+
+
+def check_camera(cfg, policy_dir, where: str) -> None:
+    """Fail loudly when ``cfg`` would show the policy frames of another camera than it was trained on."""
+    cam = trained_camera(policy_dir)
+    if cam is not None and cam != cfg.camera:
+        raise ValueError(f"{where}: the stage-B policy {policy_dir} was trained on the {cam!r} camera but the "
+                         f"config ({cfg.name}) renders {cfg.camera!r}; use the preset it was trained with or "
+                         f"dataclasses.replace(cfg, camera={cam!r}).")
+
+
+def load_trained_policy(policy_dir, store: EpisodeStore, conditioning="auto", cfg=None):
+    """A frozen :class:`vla_bridge.policy.TorchVLAPolicy` from a stage B directory (its ``final`` if present).
+    ``cfg``: the pipeline config whose frames the policy will see; refused (:func:`check_camera`) when its
+    camera is not the one the policy was trained on."""
     from vla_bridge import stages
 
+    if cfg is not None:
+        check_camera(cfg, policy_dir, "load_trained_policy")
     return stages.load_frozen_policy(policy_dir, store.stats, {"h1": "d1", "m2": "d2"}[store.dataset], conditioning)

@@ -82,7 +82,7 @@ def jax_tree_numpy(tree, n: int):
 def load_models(cfg, store: EpisodeStore, policy_dir, encoder_dir=None):
     """(frozen stage B policy, encode_fn, encoder params) for :func:`causal_rollout`; no encoder directory: the
     oracle (language-conditioned) policy, ``encode_fn = params = None``."""
-    policy = load_trained_policy(policy_dir, store)
+    policy = load_trained_policy(policy_dir, store, cfg=cfg)
     encode = enc_params = None
     if encoder_dir is not None:
         encode, enc_params = load_encoder(encoder_dir, cfg, store)
