@@ -20,6 +20,7 @@ import pytest
 from brainvla_jax import datasets, envs
 from brainvla_jax.config import get_pipeline
 from brainvla_jax.envs import d1_hand
+from test_frames import _RecordingPolicy
 
 
 def _seg(store, camera: str, qpos, mocap, res: int = 96) -> np.ndarray:
@@ -75,15 +76,8 @@ def test_the_configured_camera_reaches_stage_b_and_the_rollouts(debug_stores):
     cfg = dataclasses.replace(get_pipeline("debug"), camera="workspace")
     assert get_pipeline("debug").camera == "front"
 
-    class Recorder:
-        chunk, action_dim = 8, 7
-
-        def __init__(self):
-            self.images = []
-
-        def infer(self, obs):
-            self.images.append(np.asarray(obs.image))
-            return np.zeros((obs.image.shape[0], self.chunk, self.action_dim), np.float32)
+    class Recorder(_RecordingPolicy):  # test_frames' recording policy, with D1's 7 action dimensions
+        action_dim = 7
 
     with EpisodeStore(debug_stores["h1"]) as store:
         ref = {c: FrameRenderer(envs.make_env("d1", pose_map=store.pose_map, camera=c, render_size=cfg.render_size,

@@ -10,6 +10,7 @@ Each configuration is ``name:field=value,...`` over :class:`brainvla_jax.config.
 ``--stage-c`` then trains stage C on that policy, rolls BrainVLA out and measures the instruction retrieval;
 ``--stage-c-variants "b32:stage_c_batch=32" "lam:lambda_align=0.1"`` (implies ``--stage-c``) does so once per
 variant — its fields over the configuration's — so one stage-B policy serves several stage-C recipes.
+``--policy DIR`` skips stage B: every configuration uses that trained policy (stage-C variants on one policy).
 ``--empty-oracle`` adds the oracle rolled out on the empty instruction (``rollout_empty``: what the policy's frame
 and proprio alone give; session 12).
 Writes ``OUT/<name>/{policy,rollout_oracle}`` and appends to ``OUT/results.jsonl`` (one row per configuration, and
@@ -46,6 +47,9 @@ def main(argv=None):
                     help="also roll the policy out on the empty instruction (what its frame and proprio alone give)")
     ap.add_argument("--stage-c-variants", nargs="+", default=None, metavar="NAME:FIELD=VALUE,...",
                     help="stage-C recipes tried on each configuration's policy (implies --stage-c)")
+    ap.add_argument("--policy", default=None,
+                    help="an existing stage-B run directory: every configuration uses it (symlinked as "
+                         "OUT/<name>/policy) instead of training one — for stage-C variants on one policy")
     ap.add_argument("configs", nargs="+")
     a = ap.parse_args(argv)
 
@@ -69,7 +73,13 @@ def main(argv=None):
         name, cfg, kw = parse(spec, base)
         d = out / name
         t0 = time.time()
-        res = policy.train_policy(cfg, a.store, d / "policy", progress=False)
+        if a.policy:
+            d.mkdir(parents=True, exist_ok=True)
+            if not (d / "policy").exists():
+                (d / "policy").symlink_to(Path(a.policy).resolve(), target_is_directory=True)
+            res = {}
+        else:
+            res = policy.train_policy(cfg, a.store, d / "policy", progress=False)
         t1 = time.time()
         rollout.rollout_report(cfg, a.store, d / "policy", None, d / "rollout_oracle", split="test", videos=0,
                                progress=False)
