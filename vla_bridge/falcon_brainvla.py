@@ -204,6 +204,7 @@ class BrainVLADecoder(BCIDecoder):
         from brainvla_jax import datasets
         from brainvla_jax.config import get_pipeline
         from brainvla_jax.stages import encoder as encoder_stage
+        from brainvla_jax.stages.policy import check_camera
         from brainvla_jax.data.episodes import EpisodeStore
         from vla_bridge import stages
 
@@ -211,8 +212,6 @@ class BrainVLADecoder(BCIDecoder):
         try:
             name = preset or {"h1": "debug", "m2": "debug-d2"}[store.dataset]
             cfg = get_pipeline(name)
-            from brainvla_jax.stages.policy import check_camera
-
             check_camera(cfg, policy_dir, "the FALCON BrainVLA bundle")  # its scene renders cfg.camera
             policy = stages.load_frozen_policy(policy_dir, store.stats, datasets.get_dataset(store.dataset).instructions,
                                                conditioning)

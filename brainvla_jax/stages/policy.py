@@ -156,8 +156,10 @@ def trained_camera(policy_dir) -> str | None:
     :func:`train_policy`). ``policy_dir``: the run directory or its ``final`` / a checkpoint inside it."""
     import json
 
+    from brainvla_jax.train.rundir import RECORD_FILE
+
     d = Path(policy_dir)
-    for rec in (d / "record.json", d.parent / "record.json"):
+    for rec in (d / RECORD_FILE, d.parent / RECORD_FILE):
         if rec.is_file():
             preset = json.loads(rec.read_text()).get("config", {}).get("inputs", {}).get("preset", {})
             return str(preset.get("camera", "front"))
