@@ -226,3 +226,15 @@ def test_running_unit_bias_counts_the_sessions_own_past_only():
     with pytest.raises(ValueError, match="history must be >= the window"):
         running_unit_bias(t, u, 6, te, t_start, 0.5)
     assert session_start(np.array([0.02, 0.04, 0.06])) == pytest.approx(0.0)
+
+
+def test_default_buckets_pad_at_most_an_eighth_above_2048_tokens():
+    """The padded token length is what the spike encoder pays for (session 17: the tiny D1 store's busiest window,
+    2,211 tokens, padded to 4,096 under powers of two doubled stage C's encoder cost): every length from 2,049 to
+    8,192 tokens is padded by at most 12.5 %, and every shorter one by less than 256 tokens."""
+    n = np.arange(1, 8193)
+    L = np.array([bucket_length(int(k)) for k in n])
+    assert np.all(L >= n)
+    assert np.all(L[n > 2048] <= 1.125 * n[n > 2048]), "more than 12.5 % padding above 2,048 tokens"
+    assert np.all(L[n <= 2048] - n[n <= 2048] < 256)
+    assert bucket_length(2211) == 2304 and bucket_length(1243) == 1280  # the tiny D1 / D2 stores' busiest windows

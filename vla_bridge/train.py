@@ -416,7 +416,6 @@ def _norm_inputs(policy: TorchVLAPolicy, batch: Mapping):
 
 def _torch_half(policy, z, batch):
     import jax
-
     pn, an = _norm_inputs(policy, batch)
     loss_a, dz = policy_action_loss_and_grad(policy, z, batch.get("images"), pn, an, vision=batch.get("vision"))
     dz_j = torch_to_jax(dz.contiguous())
@@ -444,7 +443,6 @@ def stage_c_step(encoder_apply: Callable, params, opt_state, batch: Mapping, pol
 
     if optimizer is None:
         raise ValueError("stage_c_step needs optimizer= (an optax GradientTransformation, e.g. optax.adamw(1e-4)).")
-
     enc_batch = {k: v for k, v in batch.items() if k not in TORCH_KEYS}
 
     def fwd(p):
@@ -455,9 +453,9 @@ def stage_c_step(encoder_apply: Callable, params, opt_state, batch: Mapping, pol
     loss_a, dz = _torch_half(policy, z, batch)
     (grads,) = pullback((dz, jnp.asarray(lambda_align, dtype=l_align.dtype)))
     updates, opt_state = optimizer.update(grads, opt_state, params)
-    params = optax.apply_updates(params, updates)
     la = float(l_align)
-    return params, opt_state, {"loss": loss_a + lambda_align * la, "action_loss": loss_a, "align_loss": la}
+    return optax.apply_updates(params, updates), opt_state, {"loss": loss_a + lambda_align * la,
+                                                             "action_loss": loss_a, "align_loss": la}
 
 
 def make_stage_c_step(encoder_apply: Callable, align_loss_fn: Callable, optimizer, policy: TorchVLAPolicy,
@@ -487,7 +485,10 @@ def make_stage_c_step(encoder_apply: Callable, align_loss_fn: Callable, optimize
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state
 
+    dev = jax.devices()[0]  # a fresh state is uncommitted, the step's outputs are not: fwd/bwd compiled twice
+
     def step(params, opt_state, batch):
+        params, opt_state = jax.device_put((params, opt_state), dev)  # (≈ 6 s of XLA:CPU per stage C)
         enc_batch = {k: v for k, v in batch.items() if k not in TORCH_KEYS}
         z, l_align, pullback = fwd(params, enc_batch)
         loss_a, dz = _torch_half(policy, z, batch)

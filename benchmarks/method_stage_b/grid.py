@@ -11,6 +11,9 @@ Each configuration is ``name:field=value,...`` over :class:`brainvla_jax.config.
 ``--stage-c-variants "b32:stage_c_batch=32" "lam:lambda_align=0.1"`` (implies ``--stage-c``) does so once per
 variant — its fields over the configuration's — so one stage-B policy serves several stage-C recipes.
 ``--policy DIR`` skips stage B: every configuration uses that trained policy (stage-C variants on one policy).
+``--train-split`` also rolls the oracle and BrainVLA out on the training sessions (``train`` and
+``brainvla_train`` in the row): a gap that is there on the training sessions too is a fitting gap, one that is
+not is a cross-session one (session 17).
 ``--empty-oracle`` adds the oracle rolled out on the empty instruction (``rollout_empty``: what the policy's frame
 and proprio alone give; session 12).
 Writes ``OUT/<name>/{policy,rollout_oracle}`` and appends to ``OUT/results.jsonl`` (one row per configuration, and
@@ -50,6 +53,9 @@ def main(argv=None):
     ap.add_argument("--policy", default=None,
                     help="an existing stage-B run directory: every configuration uses it (symlinked as "
                          "OUT/<name>/policy) instead of training one — for stage-C variants on one policy")
+    ap.add_argument("--train-split", action="store_true",
+                    help="also roll the oracle (and BrainVLA) out on the training sessions: tells a fitting gap "
+                         "from a generalisation gap")
     ap.add_argument("configs", nargs="+")
     a = ap.parse_args(argv)
 
@@ -88,8 +94,11 @@ def main(argv=None):
         row = dict(name=name, preset=a.preset, overrides=kw, stage_b_s=round(t1 - t0, 1), rollout_s=rollout_s,
                    best_step=res.get("best_step"), last_step=res.get("step"),
                    best_val=min((e.get("val_loss", float("inf")) for e in res.get("evals", []) or []), default=None),
-                   **_scores(r), per_task_sr={k: round(v["pooled"], 3) for k, v in r["per_task_sr"].items()}
-                   if isinstance(r.get("per_task_sr"), dict) else None)
+                   **_scores(r))
+        if a.train_split:
+            rollout.rollout_report(cfg, a.store, d / "policy", None, d / "rollout_oracle_train", split="train",
+                                   videos=0, progress=False)
+            row["train"] = _scores(_full(d / "rollout_oracle_train"))
         if a.empty_oracle:
             row["empty_instruction"] = _empty_oracle(cfg, a.store, d)
         if a.stage_c_variants:
@@ -97,10 +106,10 @@ def main(argv=None):
             for v in a.stage_c_variants:
                 vname, vcfg, vkw = parse(v, cfg)
                 _emit(out, dict(row, name=f"{name}/{vname}", stage_c_overrides=vkw,
-                                **_stage_c_row(vcfg, a.store, d, vname)))
+                                **_stage_c_row(vcfg, a.store, d, vname, a.train_split)))
         else:
             if a.stage_c:
-                row.update(_stage_c_row(cfg, a.store, d, ""))
+                row.update(_stage_c_row(cfg, a.store, d, "", a.train_split))
             _emit(out, row)
 
 
@@ -120,8 +129,9 @@ def _empty_oracle(cfg, store, d: Path) -> dict:
     return _scores(_full(d / "rollout_empty"))
 
 
-def _stage_c_row(cfg, store, d: Path, vname: str) -> dict:
-    """Stage C on ``d/policy``, BrainVLA's causal test rollout and the retrieval (test and train)."""
+def _stage_c_row(cfg, store, d: Path, vname: str, train_split: bool = False) -> dict:
+    """Stage C on ``d/policy``, BrainVLA's causal test rollout (``train_split``: and on the training sessions)
+    and the retrieval (test and train)."""
     from brainvla_jax.stages import encoder, rollout
 
     sfx = f"_{vname}" if vname else ""
@@ -132,7 +142,12 @@ def _stage_c_row(cfg, store, d: Path, vname: str) -> dict:
                            modality="full", videos=0, progress=False)
     ret = {sp: encoder.instruction_retrieval(cfg, store, d / f"encoder{sfx}", d / "policy", split=sp)
            for sp in ("test", "train")}
-    return dict(stage_c_s=round(t1 - t0, 1), **_scores(_full(d / f"rollout{sfx}"), "brainvla_"), retrieval=ret)
+    row = dict(stage_c_s=round(t1 - t0, 1), **_scores(_full(d / f"rollout{sfx}"), "brainvla_"), retrieval=ret)
+    if train_split:
+        rollout.rollout_report(cfg, store, d / "policy", d / f"encoder{sfx}", d / f"rollout{sfx}_train",
+                               split="train", modality="full", videos=0, progress=False)
+        row["brainvla_train"] = _scores(_full(d / f"rollout{sfx}_train"))
+    return row
 
 
 def _full(rollout_dir: Path) -> dict:
@@ -142,8 +157,11 @@ def _full(rollout_dir: Path) -> dict:
 
 def _scores(r: dict, prefix: str = "") -> dict:
     """A rollout's R², SR and per-dimension R² (rounded) under ``prefix``-ed keys."""
-    return {f"{prefix}r2": round(r["r2_mean"], 4), f"{prefix}sr": round(r["sr_mean"], 4),
-            f"{prefix}per_dim_r2": [round(x, 3) for x in r["per_dim_r2"]]}
+    out = {f"{prefix}r2": round(r["r2_mean"], 4), f"{prefix}sr": round(r["sr_mean"], 4),
+           f"{prefix}per_dim_r2": [round(x, 3) for x in r["per_dim_r2"]]}
+    if isinstance(r.get("per_task_sr"), dict):
+        out[f"{prefix}per_task_sr"] = {k: round(v["pooled"], 3) for k, v in r["per_task_sr"].items()}
+    return out
 
 
 def _emit(out: Path, row: dict) -> None:
