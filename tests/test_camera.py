@@ -121,6 +121,10 @@ def test_a_policy_is_refused_the_frames_of_another_camera(debug_stores, debug_po
     rec["config"]["inputs"]["preset"]["camera"] = "workspace"
     (tmp_path / "record.json").write_text(json.dumps(rec))
     assert policy_stage.trained_camera(tmp_path) == "workspace"
+    for bad in ('{"config": {"inputs"', '["not", "a", "record"]'):  # cut short by a kill; another JSON file
+        (tmp_path / "record.json").write_text(bad)
+        with pytest.raises(ValueError, match="not a readable run record .* camera the policy trained on is unknown"):
+            policy_stage.trained_camera(tmp_path)
 
 
 class _FakeStore:

@@ -161,8 +161,13 @@ def trained_camera(policy_dir) -> str | None:
     d = Path(policy_dir)
     for rec in (d / RECORD_FILE, d.parent / RECORD_FILE):
         if rec.is_file():
-            preset = json.loads(rec.read_text()).get("config", {}).get("inputs", {}).get("preset", {})
-            return str(preset.get("camera", "front"))
+            try:
+                preset = json.loads(rec.read_text()).get("config", {}).get("inputs", {}).get("preset", {})
+                return str(preset.get("camera", "front"))
+            except (ValueError, AttributeError) as exc:  # cut short, hand-edited, or not a run record
+                raise ValueError(f"{rec}: the stage-B run record is not a readable run record ({exc}), so the "
+                                 "camera the policy trained on is unknown; restore it from a copy of the run, or "
+                                 "train the policy again (brainvla train-policy)") from exc
     return None
 
 
