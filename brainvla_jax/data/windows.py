@@ -23,7 +23,7 @@ SPIKE, START, END = 0, 1, 2
 #: padded token lengths: multiples of 256 up to 4096, then of 512 up to 8192 — at most 12.5 % padding above 2048
 #: tokens (ours; session 17). The earlier powers of two padded the tiny D1 store's busiest training window (2,211
 #: tokens) to 4,096 and D2's (1,243) to 2,048, and the spike encoder's cost grows with the padded length: its
-#: forward + backward at batch 32 took 200 ms of a 350 ms stage-C step on 2 cores. Padding is masked out, so the
+#: forward + backward at batch 32 took 200 ms of a 452 ms stage-C step on 2 cores. Padding is masked out, so the
 #: encoder's output does not depend on the bucket (up to float summation order).
 DEFAULT_BUCKETS = tuple(range(256, 4096, 256)) + tuple(range(4096, 8192 + 1, 512))
 
