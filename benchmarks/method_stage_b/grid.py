@@ -60,7 +60,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
 
     from brainvla_jax.config import get_pipeline
-    from brainvla_jax.stages import policy, rollout
+    from brainvla_jax.stages import policy
 
     if a.fp32:
         import vla_bridge.train as vt
@@ -87,18 +87,14 @@ def main(argv=None):
         else:
             res = policy.train_policy(cfg, a.store, d / "policy", progress=False)
         t1 = time.time()
-        rollout.rollout_report(cfg, a.store, d / "policy", None, d / "rollout_oracle", split="test", videos=0,
-                               progress=False)
-        r = _full(d / "rollout_oracle")
+        oracle = _rollout_scores(cfg, a.store, d, None, "rollout_oracle", "test")
         rollout_s = round(time.time() - t1, 1)
         row = dict(name=name, preset=a.preset, overrides=kw, stage_b_s=round(t1 - t0, 1), rollout_s=rollout_s,
                    best_step=res.get("best_step"), last_step=res.get("step"),
                    best_val=min((e.get("val_loss", float("inf")) for e in res.get("evals", []) or []), default=None),
-                   **_scores(r))
+                   **oracle)
         if a.train_split:
-            rollout.rollout_report(cfg, a.store, d / "policy", None, d / "rollout_oracle_train", split="train",
-                                   videos=0, progress=False)
-            row["train"] = _scores(_full(d / "rollout_oracle_train"))
+            row["train"] = _rollout_scores(cfg, a.store, d, None, "rollout_oracle_train", "train")
         if a.empty_oracle:
             row["empty_instruction"] = _empty_oracle(cfg, a.store, d)
         if a.stage_c_variants:
@@ -117,37 +113,41 @@ def _empty_oracle(cfg, store, d: Path) -> dict:
     """The oracle rollout with every instruction replaced by the empty one (the policy's instruction table
     patched while it runs)."""
     import vla_bridge.policy as vp
-    from brainvla_jax.stages import rollout
 
     table = vp._instruction_table
     vp._instruction_table = lambda x: None if table(x) is None else tuple("" for _ in table(x))
     try:
-        rollout.rollout_report(cfg, store, d / "policy", None, d / "rollout_empty", split="test", videos=0,
-                               progress=False)
+        return _rollout_scores(cfg, store, d, None, "rollout_empty", "test")
     finally:
         vp._instruction_table = table
-    return _scores(_full(d / "rollout_empty"))
 
 
 def _stage_c_row(cfg, store, d: Path, vname: str, train_split: bool = False) -> dict:
     """Stage C on ``d/policy``, BrainVLA's causal test rollout (``train_split``: and on the training sessions)
     and the retrieval (test and train)."""
-    from brainvla_jax.stages import encoder, rollout
+    from brainvla_jax.stages import encoder
 
     sfx = f"_{vname}" if vname else ""
     t0 = time.time()
     encoder.stage_c(cfg, store, d / f"encoder{sfx}", d / "policy", objective="both", progress=False)
     t1 = time.time()
-    rollout.rollout_report(cfg, store, d / "policy", d / f"encoder{sfx}", d / f"rollout{sfx}", split="test",
-                           modality="full", videos=0, progress=False)
+    brainvla = _rollout_scores(cfg, store, d, d / f"encoder{sfx}", f"rollout{sfx}", "test", "brainvla_")
     ret = {sp: encoder.instruction_retrieval(cfg, store, d / f"encoder{sfx}", d / "policy", split=sp)
            for sp in ("test", "train")}
-    row = dict(stage_c_s=round(t1 - t0, 1), **_scores(_full(d / f"rollout{sfx}"), "brainvla_"), retrieval=ret)
+    row = dict(stage_c_s=round(t1 - t0, 1), **brainvla, retrieval=ret)
     if train_split:
-        rollout.rollout_report(cfg, store, d / "policy", d / f"encoder{sfx}", d / f"rollout{sfx}_train",
-                               split="train", modality="full", videos=0, progress=False)
-        row["brainvla_train"] = _scores(_full(d / f"rollout{sfx}_train"))
+        row["brainvla_train"] = _rollout_scores(cfg, store, d, d / f"encoder{sfx}", f"rollout{sfx}_train", "train")
     return row
+
+
+def _rollout_scores(cfg, store, d: Path, encoder_dir, name: str, split: str, prefix: str = "") -> dict:
+    """The causal rollout of ``d/policy`` (with ``encoder_dir``: BrainVLA; None: the oracle) on ``split`` into
+    ``d/name``, and its :func:`_scores`."""
+    from brainvla_jax.stages import rollout
+
+    rollout.rollout_report(cfg, store, d / "policy", encoder_dir, d / name, split=split, modality="full", videos=0,
+                           progress=False)
+    return _scores(_full(d / name), prefix)
 
 
 def _full(rollout_dir: Path) -> dict:
