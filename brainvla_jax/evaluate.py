@@ -114,7 +114,9 @@ def score(dataset: str, episodes: list[dict], pred_action: np.ndarray, meas: dic
 
 def _score_segments(spec, strings, e: dict, meas: dict, i: int, bad: np.ndarray, task_hits: dict) -> list[dict]:
     """D1 outcomes of episode ``i``'s task segments (a segment with a non-finite action fails); scored outcomes
-    are added to ``task_hits`` {task: [(session, ok)]}."""
+    are added to ``task_hits`` {task: [(session, ok, checks)]}. Each scored segment also records ``checks``
+    (:func:`brainvla_jax.metrics.d1_segment_checks`' named conditions, plus ``finite``: no non-finite action)
+    and ``measures`` (the values they compared)."""
     outs = []
     for sg in e["segments"]:
         a, b = sg["start"], sg["stop"]
@@ -123,12 +125,16 @@ def _score_segments(spec, strings, e: dict, meas: dict, i: int, bad: np.ndarray,
         m = {k: np.asarray(meas[k][i, a:b], np.float64) for k in spec.meas_names}
         for k in D1_GT:
             m[f"{k}_gt"] = np.asarray(e[f"meas_{k}"][a:b], np.float64)
-        ok = metrics.d1_segment_success(task, text, m)
-        if ok is not None and bad[i, a:b].any():
-            ok = False
-        outs.append(dict(task=task, start=a, stop=b, success=ok))
-        if ok is not None:
-            task_hits.setdefault(task, []).append((e["session"], bool(ok)))
+        checks = metrics.d1_segment_checks(task, text, m)
+        ok = None if checks is None else all(checks.values())
+        out = dict(task=task, start=a, stop=b, success=ok)
+        if checks is not None:
+            # (ours) why: the criterion's named conditions and the values they compared (rollout_full.json)
+            checks["finite"] = not bad[i, a:b].any()
+            ok = out["success"] = all(checks.values())
+            out.update(checks=checks, measures=metrics.d1_segment_measures(task, text, m))
+            task_hits.setdefault(task, []).append((e["session"], bool(ok), checks))
+        outs.append(out)
     return outs
 
 
@@ -157,11 +163,12 @@ def _summarise(res: EvalResult, by_session: dict, task_hits: dict) -> None:
     res.per_dim_r2 = _r2_per_dim(yc, pc)
     for task, hits in task_hits.items():
         per_s = {}
-        for sid, ok in hits:
+        for sid, ok, _ in hits:
             per_s.setdefault(sid, []).append(ok)
         rates = np.array([np.mean(v) for v in per_s.values()])
-        res.per_task_sr[task] = dict(pooled=float(np.mean([ok for _, ok in hits])), mean=float(rates.mean()),
-                                     std=float(rates.std()), n=len(hits))
+        failed = {c: sum(not ch[c] for _, _, ch in hits) for c in hits[0][2]}
+        res.per_task_sr[task] = dict(pooled=float(np.mean([ok for _, ok, _ in hits])), mean=float(rates.mean()),
+                                     std=float(rates.std()), n=len(hits), failed=failed)
 
 
 def _jsonable(x):
@@ -197,6 +204,25 @@ def write_table(rows: list[dict], out_dir: Path, name: str, title: str = "") -> 
     outputs.write_text(md, "\n".join(lines).lstrip() + "\n", "report table")
     outputs.write_text(cs, "\n".join(csv) + "\n", "report table")
     return md, cs
+
+
+def write_task_table(results: dict, out_dir: Path, name: str = "rollout_tasks") -> Path | None:
+    """(ours) D1: per method and task, the scored segments, their SR and how many failed each condition of the
+    task's success criterion (``EvalResult.per_task_sr[task]["failed"]``; a segment can fail several) as
+    Markdown — where a rollout's SR is lost. None (nothing written) when no result has per-task conditions."""
+    rows = [(r.method, t, v) for r in results.values() for t, v in r.per_task_sr.items() if "failed" in v]
+    if not rows:
+        return None
+    lines = ["# Failed conditions of the D1 success criteria, per task", "",
+             "A segment fails when any condition of its task fails (the paper's table \"D1 success criteria\"; "
+             "`finite`: no non-finite action); it can fail several. Per segment: `checks` and `measures` in "
+             "rollout_*.json.", "", "| method | task | n | SR | failed conditions |", "|---|---|---|---|---|"]
+    for method, task, v in rows:
+        why = ", ".join(f"{c} {k}" for c, k in v["failed"].items() if k) or "none"
+        lines.append(f"| {method} | {task} | {v['n']} | {v['pooled']:.2f} | {why} |")
+    path = Path(out_dir) / f"{name}.md"
+    outputs.write_text(path, "\n".join(lines) + "\n", "report table")
+    return path
 
 
 def save_json(obj, path: Path):

@@ -261,11 +261,6 @@ def _closure(instruction: str, m) -> float | None:
     return None if p is None or s is None else max(p, s)
 
 
-def _roll_ok(m, th) -> bool:
-    r, r_gt = _last(m, "roll"), _last(m, "roll_gt")
-    return r is not None and r_gt is not None and abs(float(wrap_pi(r - r_gt))) <= th.roll
-
-
 def shape_coordinate(instruction: str, m) -> str | None:
     """The Shape coordinate: pinch, scoop or thumb named by the instruction, in that priority; if none is
     named, the one with the largest |GT change| (last − first finite GT value; ties in that priority)."""
@@ -282,7 +277,8 @@ def shape_coordinate(instruction: str, m) -> str | None:
 
 def d1_segment_success(task: str | None, instruction: str | None, m: Mapping[str, Sequence[float]],
                        thresholds: D1Thresholds = D1Thresholds()) -> bool | None:
-    """Success of one D1 task segment (the paper's table "D1 success criteria").
+    """Success of one D1 task segment (the paper's table "D1 success criteria"): every condition of
+    :func:`d1_segment_checks` holds.
 
     Args:
       task: one of :data:`TASKS`; anything else (None, an unmapped tag) → None (excluded from scoring).
@@ -299,42 +295,80 @@ def d1_segment_success(task: str | None, instruction: str | None, m: Mapping[str
     recorded start makes both changes relative to the same, true initial configuration); success iff
     |q_T − q_T^GT| ≤ 0.18 and (|Δq^GT| < 0.05 or sign Δq = sign Δq^GT).
     """
+    checks = d1_segment_checks(task, instruction, m, thresholds)
+    return None if checks is None else all(checks.values())
+
+
+def d1_segment_measures(task: str | None, instruction: str | None, m: Mapping[str, Sequence[float]]
+                        ) -> dict | None:
+    """(ours) The quantities ``task``'s success criterion compares with its thresholds, for reports of *why* a
+    segment failed: ``d_item_min`` (Reach, Grasp), ``d_item_T`` (Orient), ``d_target_T`` (Carry, Orient2,
+    Release), ``e_roll`` (Orient, Orient2), ``c_T`` (Grasp, Carry, Release); Shape: ``shape_coordinate``,
+    ``shape_error`` = |q_T − q_T^GT|, ``shape_change`` = Δq and ``shape_change_gt`` = Δq^GT. A value that
+    cannot be measured (its series missing or never finite) is None. None for an unscored task."""
     if task not in TASKS:
         return None
-    th = thresholds
     ins = (instruction or "").lower()
+    out: dict = {}
     if task in ("Reach", "Grasp"):
         d = _finite(m, "d_item")
-        if d is None:
-            return False
-        if task == "Reach":
-            return bool(d.min() <= th.reach_item)
-        c = _closure(ins, m)
-        return bool(d.min() <= th.grasp_item and c is not None and c >= th.closed)
+        out["d_item_min"] = None if d is None else float(d.min())
     if task == "Orient":
-        d = _last(m, "d_item")
-        return bool(d is not None and d <= th.orient_item and _roll_ok(m, th))
+        out["d_item_T"] = _last(m, "d_item")
+    if task in ("Carry", "Orient2", "Release"):
+        out["d_target_T"] = _last(m, "d_target")
+    if task in ("Orient", "Orient2"):
+        r, r_gt = _last(m, "roll"), _last(m, "roll_gt")
+        out["e_roll"] = None if r is None or r_gt is None else abs(float(wrap_pi(r - r_gt)))
+    if task in ("Grasp", "Carry", "Release"):
+        out["c_T"] = _closure(ins, m)
+    if task == "Shape":
+        name = shape_coordinate(ins, m)
+        q = None if name is None else _finite(m, name)
+        g = None if name is None else _finite(m, f"{name}_gt")
+        ok = q is not None and g is not None
+        out["shape_coordinate"] = name
+        out["shape_error"] = float(abs(q[-1] - g[-1])) if ok else None
+        out["shape_change"] = float(q[-1] - g[0]) if ok else None
+        out["shape_change_gt"] = float(g[-1] - g[0]) if ok else None
+    return out
+
+
+def d1_segment_checks(task: str | None, instruction: str | None, m: Mapping[str, Sequence[float]],
+                      thresholds: D1Thresholds = D1Thresholds()) -> dict[str, bool] | None:
+    """The named conditions of ``task``'s row of the paper's table "D1 success criteria", each True when it
+    holds; a condition whose measurement is unavailable fails. Reach ``near`` (min d_item ≤ 0.055); Orient
+    ``near`` (d_item_T ≤ 0.075), ``roll`` (e_roll ≤ 0.35); Shape ``error`` (|q_T − q_T^GT| ≤ 0.18),
+    ``direction`` (|Δq^GT| < 0.05 or the signs agree); Grasp ``near`` (min d_item ≤ 0.065), ``closed``
+    (c_T ≥ 0.60); Carry ``on_target`` (d_target_T ≤ 0.070), ``closed``; Orient2 ``on_target`` (≤ 0.070),
+    ``roll``; Release ``on_target`` (≤ 0.075), ``open`` (c_T ≤ 0.35). None for an unscored task.
+    :func:`d1_segment_success` is their conjunction; the values compared are :func:`d1_segment_measures`'."""
+    v = d1_segment_measures(task, instruction, m)
+    if v is None:
+        return None
+    th = thresholds
+
+    def le(x, t):
+        return x is not None and bool(x <= t)
+
+    def ge(x, t):
+        return x is not None and bool(x >= t)
+
+    if task == "Reach":
+        return {"near": le(v["d_item_min"], th.reach_item)}
+    if task == "Grasp":
+        return {"near": le(v["d_item_min"], th.grasp_item), "closed": ge(v["c_T"], th.closed)}
+    if task == "Orient":
+        return {"near": le(v["d_item_T"], th.orient_item), "roll": le(v["e_roll"], th.roll)}
     if task == "Orient2":
-        d = _last(m, "d_target")
-        return bool(d is not None and d <= th.orient2_target and _roll_ok(m, th))
-    if task in ("Carry", "Release"):
-        d, c = _last(m, "d_target"), _closure(ins, m)
-        if d is None or c is None:
-            return False
-        if task == "Carry":
-            return bool(d <= th.carry_target and c >= th.closed)
-        return bool(d <= th.release_target and c <= th.open)
-    # Shape
-    name = shape_coordinate(ins, m)
-    if name is None:
-        return False
-    q, g = _finite(m, name), _finite(m, f"{name}_gt")
-    if q is None or g is None:
-        return False
-    q0 = g[0]
-    dq, dq_gt = q[-1] - q0, g[-1] - q0
-    agree = abs(dq_gt) < th.shape_min_change or np.sign(dq) == np.sign(dq_gt)
-    return bool(abs(q[-1] - g[-1]) <= th.shape_error and agree)
+        return {"on_target": le(v["d_target_T"], th.orient2_target), "roll": le(v["e_roll"], th.roll)}
+    if task == "Carry":
+        return {"on_target": le(v["d_target_T"], th.carry_target), "closed": ge(v["c_T"], th.closed)}
+    if task == "Release":
+        return {"on_target": le(v["d_target_T"], th.release_target), "open": le(v["c_T"], th.open)}
+    dq, dq_gt = v["shape_change"], v["shape_change_gt"]  # Shape
+    agree = dq is not None and bool(abs(dq_gt) < th.shape_min_change or np.sign(dq) == np.sign(dq_gt))
+    return {"error": le(v["shape_error"], th.shape_error), "direction": agree}
 
 
 # --------------------------------------------------------------------------------------------- SR

@@ -262,3 +262,39 @@ def test_d1_unsupported_excluded_and_pooling():
     assert s["per_session"]["a"] == 0.5 and s["per_session"]["b"] == 1.0 and math.isnan(s["per_session"]["c"])
     assert s["n_per_session"] == {"a": 2, "b": 2, "c": 0}
     assert s["mean"] == pytest.approx(0.75) and s["std"] == pytest.approx(0.25)
+
+
+def test_d1_checks_name_the_condition_that_failed_and_measure_it():
+    """Each task's named conditions: exactly the planted one fails, its measured value is reported, and the
+    success is their conjunction."""
+    ok_roll, bad_roll = dict(roll=[1.0], roll_gt=[1.0]), dict(roll=[1.0], roll_gt=[1.5])
+    cases = [  # task, instruction, series, the condition that fails (None: all hold), {measure: value}
+        ("Reach", "reach", _m(d_item=[0.3, 0.05, 0.2]), None, {"d_item_min": 0.05}),
+        ("Reach", "reach", _m(d_item=[0.3, 0.06]), "near", {"d_item_min": 0.06}),
+        ("Grasp", "pinch the red item", _m(d_item=[0.2, 0.01], pinch=[0.5]), "closed", {"c_T": 0.5}),
+        ("Grasp", "pinch the red item", _m(d_item=[0.2, 0.07], pinch=[0.9]), "near", {"d_item_min": 0.07}),
+        ("Orient", "x", _m(d_item=[0.01, 0.08], **ok_roll), "near", {"d_item_T": 0.08}),
+        ("Orient", "x", _m(d_item=[0.01], **bad_roll), "roll", {"e_roll": 0.5}),
+        ("Orient2", "x", _m(d_target=[0.01], **bad_roll), "roll", {"e_roll": 0.5}),
+        ("Orient2", "x", _m(d_target=[0.01, 0.09], **ok_roll), "on_target", {"d_target_T": 0.09}),
+        ("Carry", "x", _m(d_target=[0.01], pinch=[0.3], scoop=[0.2]), "closed", {"c_T": 0.3}),
+        ("Carry", "x", _m(d_target=[0.2], pinch=[0.9], scoop=[0.9]), "on_target", {"d_target_T": 0.2}),
+        ("Release", "x", _m(d_target=[0.01], pinch=[0.5], scoop=[0.0]), "open", {"c_T": 0.5}),
+        ("Release", "x", _m(d_target=[0.1], pinch=[0.0], scoop=[0.0]), "on_target", {"d_target_T": 0.1}),
+        ("Shape", "move the thumb inward", _m(thumb=[0.6, 0.62], thumb_gt=[0.6, 0.5]), "direction",
+         {"shape_coordinate": "thumb", "shape_change": 0.02, "shape_change_gt": -0.1}),
+        ("Shape", "move the thumb inward", _m(thumb=[0.6, 0.1], thumb_gt=[0.6, 0.4]), "error",
+         {"shape_error": 0.3}),
+    ]
+    for task, ins, m, fails, want in cases:
+        checks = M.d1_segment_checks(task, ins, m)
+        assert [c for c, ok in checks.items() if not ok] == ([] if fails is None else [fails]), (task, fails, checks)
+        assert d1s(task, ins, m) is (fails is None)
+        got = M.d1_segment_measures(task, ins, m)
+        for k, v in want.items():
+            assert got[k] == (v if isinstance(v, str) else pytest.approx(v)), (task, k, got)
+    # a missing measurement is None and fails its condition; an unscored task has neither
+    assert M.d1_segment_measures("Carry", "x", _m(d_target=[0.01])) == {"d_target_T": 0.01, "c_T": None}
+    assert M.d1_segment_checks("Carry", "x", _m(d_target=[0.01])) == {"on_target": True, "closed": False}
+    assert M.d1_segment_checks(None, "x", _m(d_item=[0.0])) is None
+    assert M.d1_segment_measures("Intertrial", "x", _m(d_item=[0.0])) is None

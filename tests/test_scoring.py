@@ -190,3 +190,41 @@ def test_r2_and_success_read_only_the_eval_mask_bins():
     res = evaluate.score("m2", eps, np.stack(preds))
     assert res.r2_mean == pytest.approx(1.0) and res.r2_std == pytest.approx(0.0)
     assert all(v["n_bins"] == 60 for v in res.per_session.values())
+
+
+def test_d1_report_counts_the_failed_conditions_of_each_task(debug_stores, tmp_path):
+    """Standing still: every scored segment carries its named checks and measures, ``per_task_sr[task]["failed"]``
+    counts each condition's failures as computed by hand, a non-finite action fails the segment as ``finite``,
+    and the rollout's task table lists the counts."""
+    with EpisodeStore(debug_stores["h1"]) as store:
+        ids = np.arange(len(store))
+        eps = [store.episode(int(k)) for k in ids]
+        zeros = [np.zeros_like(a) for a in _gt(eps)]
+        sg0 = next(sg for sg in eps[0]["segments"] if sg["task"] == "Shape")
+        zeros[0][sg0["start"] + 1] = np.nan  # one non-finite action inside the first Shape segment
+        res = baselines_stage.replay_and_score(store, ids, zeros, method="zero")
+        hand = _zero_policy_by_hand("h1", eps, store.pose_map)
+    want: dict = {}
+    segs = [(e, sg, got) for e, ep in zip(eps, res.per_episode) for sg, got in zip(e["segments"], ep["segments"])]
+    assert len(segs) == len(hand)
+    for (e, sg, got), by_hand in zip(segs, hand):
+        if got["success"] is None:
+            assert "checks" not in got and by_hand is None
+            continue
+        assert got["success"] == all(got["checks"].values())
+        for c, ok in got["checks"].items():
+            want.setdefault(sg["task"], {}).setdefault(c, 0)
+            want[sg["task"]][c] += not ok
+        assert got["measures"] and all(v is None or isinstance(v, (float, str)) for v in got["measures"].values())
+        if e is eps[0] and sg["start"] == sg0["start"]:
+            assert got["checks"]["finite"] is False and got["success"] is False
+        else:
+            assert got["checks"]["finite"] is True and got["success"] == by_hand
+    assert {t: v["failed"] for t, v in res.per_task_sr.items()} == want
+    assert want["Shape"]["finite"] == 1 and sum(n for t in want.values() for n in t.values()) > 1
+    path = evaluate.write_task_table({"full": res}, tmp_path)
+    text = path.read_text()
+    for task, failed in want.items():
+        row = next(line for line in text.splitlines() if line.startswith(f"| zero | {task} |"))
+        for c, n in failed.items():
+            assert (f"{c} {n}" in row) == (n > 0), (row, c, n)

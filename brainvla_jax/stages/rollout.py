@@ -131,6 +131,7 @@ def rollout_report(cfg, store_path, policy_dir, encoder_dir, out, split="test", 
     for name, r in full.items():
         evaluate.save_json(r.to_json(), out / f"rollout_{safe_name(name)}.json")
     evaluate.write_table(rows, out, "rollout", title=f"Causal rollouts on {store.dataset} {split} sessions")
+    evaluate.write_task_table(full, out)
     outputs.write_json(out / "timing.json", dict(seconds=elapsed, episodes=len(eps) * len(mods)), "report")
     try:
         plot_report(store, full, results, out)
