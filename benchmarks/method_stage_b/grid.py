@@ -5,7 +5,8 @@ closed-loop oracle (true instruction) on the test sessions; one JSON line per co
         --out /tmp/grid "b32:stage_b_batch=32,stage_b_steps=900" "b32cos:stage_b_batch=32,stage_b_lr_schedule=cosine"
 
 Each configuration is ``name:field=value,...`` over :class:`brainvla_jax.config.PipelineConfig` fields (parsed as
-``experiments/data_efficiency.py --fixed``).
+``experiments/data_efficiency.py --fixed``), plus ``seed=N`` (stage B's seed; the product's is 7) and
+``init_std=S`` (the random tiny policy's initial weight std, decoder and ViTs; the product's decoder uses 0.02).
 ``--fp32`` keeps stage B in float32 on a GPU (the CPU's arithmetic; the product uses bf16 autocast on CUDA).
 ``--stage-c`` then trains stage C on that policy, rolls BrainVLA out and measures the instruction retrieval;
 ``--stage-c-variants "b32:stage_c_batch=32" "lam:lambda_align=0.1"`` (implies ``--stage-c``) does so once per
@@ -29,13 +30,72 @@ import time
 from pathlib import Path
 
 
+#: keys of a configuration that are not PipelineConfig fields: stage B's seed (StageBConfig.seed, 7 in the
+#: product) and the random policy's initial weight scale (session 18: the decoder's ``initializer_range``, 0.02 in
+#: the product, and the same std for every ViT weight matrix)
+STAGE_B_KEYS = ("seed", "init_std")
+
+
 def parse(spec: str, base):
-    """``name:field=value,...`` -> (name, the preset with those fields, the fields)."""
+    """``name:field=value,...`` -> (name, the preset with those fields, the fields); ``seed`` / ``init_std``
+    (:data:`STAGE_B_KEYS`) are kept in the fields and applied by :func:`stage_b_options`."""
     from experiments.data_efficiency import parse_fixed
 
     name, _, body = spec.partition(":")
-    kw = parse_fixed(body)
-    return name, dataclasses.replace(base, **kw), kw
+    parts = [x for x in body.split(",") if x]
+    extra = {k: float(v) for k, _, v in (x.partition("=") for x in parts) if k in STAGE_B_KEYS}
+    kw = parse_fixed(",".join(x for x in parts if x.partition("=")[0] not in STAGE_B_KEYS))
+    return name, dataclasses.replace(base, **kw), {**kw, **extra}
+
+
+class stage_b_options:
+    """Context: stage B runs with ``seed`` (StageBConfig's default) and ``init_std`` (the random policy's
+    initial weights) from a configuration's fields, restored afterwards; no such field: nothing patched."""
+
+    def __init__(self, kw: dict):
+        self.seed, self.std = kw.get("seed"), kw.get("init_std")
+
+    def __enter__(self):
+        import torch
+        import vla_bridge.config as vc
+        import vla_bridge.stages as vs
+        import vla_bridge.train as vt
+
+        self.undo = []
+        if self.seed is not None:
+            orig_post = vt.StageBConfig.__post_init__
+            seed = int(self.seed)
+
+            def post(cfg):
+                object.__setattr__(cfg, "seed", seed)
+                orig_post(cfg)
+
+            vt.StageBConfig.__post_init__ = post
+            self.undo.append(lambda: setattr(vt.StageBConfig, "__post_init__", orig_post))
+        if self.std is not None:
+            std, orig_llama, orig_build = self.std, vc.VLAConfig.llama_config, vs.build_policy
+
+            def llama_config(cfg):
+                c = orig_llama(cfg)
+                c.initializer_range = std
+                return c
+
+            def build_policy(cfg, **kw):
+                model = orig_build(cfg, **kw)
+                with torch.no_grad():
+                    for n, w in model.backbone.vision_backbone.named_parameters():
+                        if w.ndim == 2 and n.endswith("weight"):
+                            w.normal_(0.0, std)
+                return model
+
+            vc.VLAConfig.llama_config, vs.build_policy = llama_config, build_policy
+            self.undo.append(lambda: setattr(vc.VLAConfig, "llama_config", orig_llama))
+            self.undo.append(lambda: setattr(vs, "build_policy", orig_build))
+        return self
+
+    def __exit__(self, *exc):
+        for f in reversed(self.undo):
+            f()
 
 
 def main(argv=None):
@@ -85,7 +145,8 @@ def main(argv=None):
                 (d / "policy").symlink_to(Path(a.policy).resolve(), target_is_directory=True)
             res = {}
         else:
-            res = policy.train_policy(cfg, a.store, d / "policy", progress=False)
+            with stage_b_options(kw):
+                res = policy.train_policy(cfg, a.store, d / "policy", progress=False)
         t1 = time.time()
         oracle = _rollout_scores(cfg, a.store, d, None, "rollout_oracle", "test")
         rollout_s = round(time.time() - t1, 1)
