@@ -125,15 +125,15 @@ def _score_segments(spec, strings, e: dict, meas: dict, i: int, bad: np.ndarray,
         m = {k: np.asarray(meas[k][i, a:b], np.float64) for k in spec.meas_names}
         for k in D1_GT:
             m[f"{k}_gt"] = np.asarray(e[f"meas_{k}"][a:b], np.float64)
-        checks = metrics.d1_segment_checks(task, text, m)
-        ok = None if checks is None else all(checks.values())
-        out = dict(task=task, start=a, stop=b, success=ok)
-        if checks is not None:
+        out = dict(task=task, start=a, stop=b, success=None)  # None: not a scored task
+        measures = metrics.d1_segment_measures(task, text, m)
+        if measures is not None:
             # (ours) why: the criterion's named conditions and the values they compared (rollout_full.json)
+            checks = metrics.d1_segment_checks(task, text, m, measures=measures)
             checks["finite"] = not bad[i, a:b].any()
-            ok = out["success"] = all(checks.values())
-            out.update(checks=checks, measures=metrics.d1_segment_measures(task, text, m))
-            task_hits.setdefault(task, []).append((e["session"], bool(ok), checks))
+            ok = all(checks.values())
+            out.update(success=ok, checks=checks, measures=measures)
+            task_hits.setdefault(task, []).append((e["session"], ok, checks))
         outs.append(out)
     return outs
 

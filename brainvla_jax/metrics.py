@@ -335,15 +335,17 @@ def d1_segment_measures(task: str | None, instruction: str | None, m: Mapping[st
 
 
 def d1_segment_checks(task: str | None, instruction: str | None, m: Mapping[str, Sequence[float]],
-                      thresholds: D1Thresholds = D1Thresholds()) -> dict[str, bool] | None:
+                      thresholds: D1Thresholds = D1Thresholds(), measures: Mapping | None = None
+                      ) -> dict[str, bool] | None:
     """The named conditions of ``task``'s row of the paper's table "D1 success criteria", each True when it
     holds; a condition whose measurement is unavailable fails. Reach ``near`` (min d_item ≤ 0.055); Orient
     ``near`` (d_item_T ≤ 0.075), ``roll`` (e_roll ≤ 0.35); Shape ``error`` (|q_T − q_T^GT| ≤ 0.18),
     ``direction`` (|Δq^GT| < 0.05 or the signs agree); Grasp ``near`` (min d_item ≤ 0.065), ``closed``
     (c_T ≥ 0.60); Carry ``on_target`` (d_target_T ≤ 0.070), ``closed``; Orient2 ``on_target`` (≤ 0.070),
     ``roll``; Release ``on_target`` (≤ 0.075), ``open`` (c_T ≤ 0.35). None for an unscored task.
-    :func:`d1_segment_success` is their conjunction; the values compared are :func:`d1_segment_measures`'."""
-    v = d1_segment_measures(task, instruction, m)
+    :func:`d1_segment_success` is their conjunction; the values compared are :func:`d1_segment_measures`'
+    (``measures``: those values when the caller has them already, so they are not measured twice)."""
+    v = d1_segment_measures(task, instruction, m) if measures is None else measures
     if v is None:
         return None
     th = thresholds
