@@ -93,6 +93,16 @@ class PipelineConfig:
     # (ours) vla_bridge.train.StageBConfig.instruction_dropout: the share of stage-B samples trained on the empty
     # instruction (the goal must then come from the frame); 0 = the paper
     stage_b_instruction_dropout: float = dataclasses.field(default=0.0, metadata=OMIT_AT_DEFAULT)
+    # (ours; the small-d1 preset) stage B also trains on the holds of an episode that no task instruction covers
+    # (D1: each trial's leading Intertrial + Presentation bins, 14 % of its scored bins; D2 has none) on the empty
+    # instruction "" with their recorded (still) actions, and the oracle rollout of such a policy gives "" there,
+    # a hold's true instruction being none. False (the paper is silent): stage B trains on task segments only and
+    # the oracle gets the trial's first instruction from its first bin, so it starts the reach during the hold,
+    # where the recorded hand is still (36 % of the tiny oracle's tx residual). The binned baselines and POYO train
+    # on every scored bin, holds included, either way. Measured (docs/method.md "Session 2026-12-24 (19)"): with
+    # small-d1's 3,000 steps the oracle goes from R² 0.56 / SR 0.55 to 0.64 / 0.65 (eight seeds each); with the
+    # tiny 1,500 its reaches often never start without the hold's head start (SR 0.53 -> 0.41), so tiny keeps False.
+    stage_b_holds: bool = dataclasses.field(default=False, metadata=OMIT_AT_DEFAULT)
     stage_c_steps: int = 1000
     stage_c_batch: int = 32
     stage_c_lr: float = 1e-4
@@ -165,6 +175,8 @@ class PipelineConfig:
                              f"{self.baseline_norm!r}")
         if self.frames not in ("rendered", "white"):
             raise ValueError(f"PipelineConfig.frames must be 'rendered' or 'white', got {self.frames!r}")
+        if not isinstance(self.stage_b_holds, bool):
+            raise ValueError(f"PipelineConfig.stage_b_holds must be True or False, got {self.stage_b_holds!r}")
         if not (0.0 <= self.stage_b_instruction_dropout < 1.0):
             raise ValueError(f"PipelineConfig.stage_b_instruction_dropout must be in [0, 1), got "
                              f"{self.stage_b_instruction_dropout}")
@@ -251,7 +263,9 @@ _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=15
 # of a 4,096-sample subset the policy over-fits, and 3,000 steps of the cosine schedule under the same validation
 # early stopping (patience 8). Stage C draws its frames from the same larger pool. Longer than the tiny
 # quickstart; `brainvla quickstart --preset small`.
-_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=3000, stage_b_pool=1 << 16)
+# (ours) small-d1 also trains stage B on the holds (PipelineConfig.stage_b_holds): eight seeds each on the lent
+# card, its oracle R² 0.56 -> 0.64 and SR 0.55 -> 0.65.
+_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=3000, stage_b_pool=1 << 16, stage_b_holds=True)
 # (ours) D2 of the CPU presets: stage B trains half of its samples on the empty instruction (docs/method.md,
 # "Instruction dropout"). D2's frames show the trial's target markers; trained with every instruction the tiny
 # policy read the goal from the words alone (the empty instruction: SR 0.12) and BrainVLA, whose latents stand in
@@ -259,7 +273,8 @@ _SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=3000, stage_b
 # 0.96, oracle 0.36 / 1.00) and BrainVLA's SR rose 0.33 -> 0.62 (15 of 24 trials). D1 keeps every instruction:
 # there the words name the task, which its frames do not show (dropout 0.5 cut D1's oracle from 0.53 / 0.29 to
 # 0.35 / 0.01). D2 keeps the paper's normalisation and camera (above).
-_D2_CPU = dict(stage_b_instruction_dropout=0.5, spike_norm_s=0.0, baseline_norm="train", camera="front")
+_D2_CPU = dict(stage_b_instruction_dropout=0.5, spike_norm_s=0.0, baseline_norm="train", camera="front",
+               stage_b_holds=False)  # every bin of a D2 episode (a trial) is instructed: no holds
 _PAPER = PipelineConfig("paper-d1", "h1", None, "paper", "paper", stage_b_steps=50_000,
                         stage_c_steps=20_000, ckpt_every=2_500, rollout_batch=64)
 

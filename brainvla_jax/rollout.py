@@ -77,13 +77,16 @@ def bucket(n: int, minimum: int = 64) -> int:
 def pack_episodes(episodes: list[dict], spikes_by_session: dict[str, Any], make_init: Callable[[dict], Any],
                   chunk: int = 8, flags: np.ndarray | None = None, min_queries: int = 1,
                   max_spikes: int | None = None, spike_norm_s: float = 0.0,
-                  n_units: int | None = None) -> tuple[EpisodeBatch, int]:
+                  n_units: int | None = None, empty_holds: bool = False) -> tuple[EpisodeBatch, int]:
     """Build an :class:`EpisodeBatch` from store episodes (host side, once per evaluation).
 
     episodes: dicts from ``EpisodeStore.episode``; spikes_by_session: ``SessionSpikes`` per session id;
     make_init: episode dict -> env init pytree (numpy leaves); spike_norm_s > 0: each query's
     ``windows.running_unit_bias`` over that many seconds of the session's past, for ``n_units`` units (the
-    recorded spikes do not depend on the policy, so it is computed here, once). Returns (batch,
+    recorded spikes do not depend on the policy, so it is computed here, once). ``instruction_ids`` (the oracle's
+    conditioning): a query bin outside every instructed segment gets the last instruction before it, else the
+    next one; ``empty_holds``: -1 instead (no instruction: the empty prompt of a policy trained on the holds,
+    ``PipelineConfig.stage_b_holds``). Returns (batch,
     max_window_spikes): the largest number of spikes any single window holds — the static ``max_spikes`` of the
     on-device tokeniser, bucketed.
     """
@@ -133,7 +136,9 @@ def pack_episodes(episodes: list[dict], spikes_by_session: dict[str, Any], make_
         ids = np.asarray(e.get("bin_instruction_id", np.full(int(e["length"]), -1)), np.int64)
         # bins without an instruction (inter-trial states): carry the last one forward, else the next (ours)
         valid = np.nonzero(ids >= 0)[0]
-        if len(valid):
+        if empty_holds:
+            instr[i] = ids[np.minimum(np.arange(Q) * chunk, len(ids) - 1)]
+        elif len(valid):
             last = np.maximum.accumulate(np.where(ids >= 0, np.arange(len(ids)), -1))
             fill = np.where(last >= 0, ids[np.maximum(last, 0)], ids[valid[0]])
             qb = np.minimum(np.arange(Q) * chunk, len(ids) - 1)

@@ -38,10 +38,11 @@ def _values(text: str, what: str, cast=float) -> list:
 
 
 def parse_fixed(text: str | None) -> dict:
-    """``--fixed poyo_steps=200,lstm_hidden=32`` -> {field: value} (ints, floats, ``none``; the sweep validates).
+    """``--fixed poyo_steps=200,lstm_hidden=32`` -> {field: value} (ints, floats, ``true`` / ``false``, ``none``;
+    the sweep validates).
 
-    >>> parse_fixed("poyo_steps=200,stage_c_lr=0.001")
-    {'poyo_steps': 200, 'stage_c_lr': 0.001}
+    >>> parse_fixed("poyo_steps=200,stage_c_lr=0.001,stage_b_holds=false")
+    {'poyo_steps': 200, 'stage_c_lr': 0.001, 'stage_b_holds': False}
     """
     out: dict = {}
     for part in (p.strip() for p in (text or "").split(",") if p.strip()):
@@ -55,7 +56,7 @@ def parse_fixed(text: str | None) -> dict:
                 break
             except ValueError:
                 pass
-        out[k.strip()] = None if v == "none" else v
+        out[k.strip()] = {"none": None, "true": True, "false": False}.get(v.lower(), v) if isinstance(v, str) else v
     return out
 
 

@@ -45,10 +45,11 @@ def test_presets_are_derived_per_family():
     """The D2 presets differ from their D1 family member only in name and dataset (dataclasses.replace), and the CPU
     presets' D2 also in its recipe: stage B's instruction dropout (docs/method.md, session 12), the normalisation
     (raw spike tokens and pooled statistics where D1 normalises per session: spike_norm_s, baseline_norm; session
-    15) and the camera (the front one where D1 takes the workspace view; session 16). Both keep the paper's
-    lambda_align (D1 took 0.003 in sessions 13-15)."""
+    15) and the camera (the front one where D1 takes the workspace view; session 16); small's D2 also in stage B's
+    holds (D1's small trains on them, D2's episodes have none; session 19). Both keep the paper's lambda_align (D1
+    took 0.003 in sessions 13-15)."""
     cpu = {"stage_b_instruction_dropout", "spike_norm_s", "baseline_norm", "camera"}
-    recipe = {"tiny-d1": cpu, "small-d1": cpu}
+    recipe = {"tiny-d1": cpu, "small-d1": cpu | {"stage_b_holds"}}
     for d1, d2 in (("debug", "debug-d2"), ("tiny-d1", "tiny-d2"), ("small-d1", "small-d2"), ("paper-d1", "paper-d2")):
         a, b = dataclasses.asdict(get_pipeline(d1)), dataclasses.asdict(get_pipeline(d2))
         assert {k for k in a if a[k] != b[k]} == {"name", "dataset"} | recipe.get(d1, set())

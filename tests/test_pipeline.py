@@ -86,8 +86,8 @@ def test_oracle_and_brain_rollout_reports(debug_stores, policy_dir, tmp_path):
 
 def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(debug_stores, tmp_path, monkeypatch):
     """``small-d1/-d2`` differ from ``tiny-d1/-d2`` only in stage B's pool (every training sample: the tiny
-    stores hold 11,192 / 13,381) and step budget; ``quickstart --preset small`` writes the *tiny* synthetic
-    tree and trains the small presets on it."""
+    stores hold 11,192 / 13,381) and step budget, and small-d1 also in training on the holds (session 19);
+    ``quickstart --preset small`` writes the *tiny* synthetic tree and trains the small presets on it."""
     from brainvla_jax.data import synthetic
     from brainvla_jax.data.episodes import EpisodeStore
     from brainvla_jax.data.samples import StoreSampler
@@ -96,7 +96,7 @@ def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(de
     for ds in ("d1", "d2"):
         tiny, small = get_pipeline(f"tiny-{ds}"), get_pipeline(f"small-{ds}")
         differ = {f.name for f in dataclasses.fields(tiny) if getattr(tiny, f.name) != getattr(small, f.name)}
-        assert differ == {"name", "stage_b_steps", "stage_b_pool"}, differ
+        assert differ == {"name", "stage_b_steps", "stage_b_pool"} | ({"stage_b_holds"} if ds == "d1" else set())
         assert small.stage_b_pool >= 4 * 13_381 and small.stage_b_steps > tiny.stage_b_steps
     with EpisodeStore(debug_stores["m2"]) as s:  # the pool is capped at the training set: every sample once
         n = len(StoreSampler(s, "train", 8, seed=0))

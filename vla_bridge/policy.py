@@ -132,6 +132,9 @@ class TorchVLAPolicy:
                 raise ValueError(f"proprio statistics have {self.proprio_norm.dim} dims, the policy "
                                  f"{self.cfg.proprio_dim}.")
         self.instructions = _instruction_table(instructions)
+        # the oracle rollout gives a policy trained on the holds (PipelineConfig.stage_b_holds) the empty
+        # instruction there (brainvla_jax.rollout.pack_episodes); set by the loader from the run's record
+        self.empty_holds = False
         if action_loss not in ("l1", "mse"):
             raise ValueError(f"action_loss must be 'l1' or 'mse', got {action_loss!r}.")
         # stage C's action loss: the objective the policy was trained with (L1, the paper; MSE, tiny presets)
@@ -192,10 +195,13 @@ class TorchVLAPolicy:
             raise ValueError("observation has instruction_ids but the policy has no instruction table; pass "
                              "instructions=('d1' | 'd2' | a list of strings) to TorchVLAPolicy.")
         ids = np.asarray(to_torch(instruction_ids).cpu()).reshape(-1)
-        bad = [int(i) for i in ids if not (0 <= int(i) < len(self.instructions))]
+        bad = [int(i) for i in ids if not (-1 <= int(i) < len(self.instructions))]
         if bad:
-            raise ValueError(f"instruction ids {bad} outside the table of {len(self.instructions)} instructions.")
-        return [self.instructions[int(i)] for i in ids]
+            raise ValueError(f"instruction ids {bad} outside the table of {len(self.instructions)} instructions "
+                             "(-1: no instruction, the empty prompt).")
+        # -1 (the stores' "no task instruction"): the empty instruction, what a stage-B policy trained on the
+        # holds (PipelineConfig.stage_b_holds) saw there
+        return [self.instructions[int(i)] if i >= 0 else "" for i in ids]
 
     # inference -------------------------------------------------------------------------------------------------
     @torch.no_grad()

@@ -45,14 +45,20 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
     """``batch_fn(step)`` for stage B: full GT frames (stage B crops them at random; ``crop=True``: the
     evaluation's centre crop), raw proprio, raw action chunks and the segment/trial instruction strings.
     ``fraction``/``fraction_seed``: the training episodes kept (``data.samples.keep_episodes``).
-    ``with_state``: also ``state``, the z-scored :func:`scene_state` the vision probe regresses."""
+    ``with_state``: also ``state``, the z-scored :func:`scene_state` the vision probe regresses.
+    ``cfg.stage_b_holds``: the samples are every scored bin, the holds no instruction covers on the empty one."""
     from brainvla_jax.data import instructions as instr
     from brainvla_jax.data.samples import StoreSampler
     from brainvla_jax.envs.sim import FrameRenderer
 
-    sampler = StoreSampler(store, split, batch_size, seed=seed, fraction=fraction, subset_seed=fraction_seed)
+    holds = bool(getattr(cfg, "stage_b_holds", False))  # also the uninstructed holds, on "" (PipelineConfig)
+    sampler = StoreSampler(store, split, batch_size, seed=seed, fraction=fraction, subset_seed=fraction_seed,
+                           require_instruction=not holds)
     frames = FrameRenderer(datasets.store_env(store, cfg), crop=crop)
-    strings = instr.instructions(store.dataset)
+    table = instr.instructions(store.dataset)
+
+    def strings(ids) -> list[str]:
+        return [table[i] if i >= 0 else "" for i in np.asarray(ids)]  # -1: a hold, no task instruction
 
     names = ("pose", "chunk", "instruction_id", "qpos", "mocap_pos")
     norm = scene_state_norm(store) if with_state else None
@@ -71,7 +77,7 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
             k = np.random.default_rng([seed, int(step)]).integers(0, len(pool["images"]), batch_size)
             out = dict(images=pool["images"][k], proprio=pool["pose"][k].astype(np.float32),
                        actions=pool["chunk"][k].astype(np.float32),
-                       instructions=[strings[i] for i in pool["instruction_id"][k]])
+                       instructions=strings(pool["instruction_id"][k]))
             return out if norm is None else {**out, "state": pool["state"][k]}
 
         return batch_fn
@@ -79,7 +85,7 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
     def batch_fn(step: int) -> dict:
         b = sampler.batch(step, with_tokens=False, names=names)
         out = dict(images=frames(b["qpos"], b["mocap_pos"]), proprio=b["pose"].astype(np.float32),
-                   actions=b["chunk"].astype(np.float32), instructions=[strings[i] for i in b["instruction_id"]])
+                   actions=b["chunk"].astype(np.float32), instructions=strings(b["instruction_id"]))
         return out if norm is None else {**out, "state": scene_state(b, norm)}
 
     return batch_fn
@@ -150,10 +156,10 @@ def _link_final(ck: Path, final: Path):
     os.replace(tmp, final)
 
 
-def trained_camera(policy_dir) -> str | None:
-    """The scene camera a stage-B run trained on: its ``record.json`` preset's ``camera`` ("front" when the
-    field is absent: the default, which records omit); None without a record (a directory not written by
-    :func:`train_policy`). ``policy_dir``: the run directory or its ``final`` / a checkpoint inside it."""
+def trained_preset(policy_dir) -> dict | None:
+    """The preset a stage-B run trained with: its ``record.json`` preset fields (fields at their default that
+    records omit are absent); None without a record (a directory not written by :func:`train_policy`).
+    ``policy_dir``: the run directory or its ``final`` / a checkpoint inside it."""
     import json
 
     from brainvla_jax.train.rundir import RECORD_FILE
@@ -163,12 +169,26 @@ def trained_camera(policy_dir) -> str | None:
         if rec.is_file():
             try:
                 preset = json.loads(rec.read_text()).get("config", {}).get("inputs", {}).get("preset", {})
-                return str(preset.get("camera", "front"))
-            except (ValueError, AttributeError) as exc:  # cut short, hand-edited, or not a run record
+                return dict(preset)
+            except (ValueError, AttributeError, TypeError) as exc:  # cut short, hand-edited, or not a run record
                 raise ValueError(f"{rec}: the stage-B run record is not a readable run record ({exc}), so the "
-                                 "camera the policy trained on is unknown; restore it from a copy of the run, or "
-                                 "train the policy again (brainvla train-policy)") from exc
+                                 "camera the policy trained on is unknown (and whether it trained on the holds); "
+                                 "restore it from a copy of the run, or train the policy again (brainvla "
+                                 "train-policy)") from exc
     return None
+
+
+def trained_camera(policy_dir) -> str | None:
+    """The scene camera a stage-B run trained on (:func:`trained_preset`'s ``camera``; "front" when the field is
+    absent: the default, which records omit); None without a record."""
+    preset = trained_preset(policy_dir)
+    return None if preset is None else str(preset.get("camera", "front"))
+
+
+def trained_on_holds(policy_dir) -> bool:
+    """Whether a stage-B run also trained on the uninstructed holds, on the empty instruction
+    (``PipelineConfig.stage_b_holds``; False without a record or when the record omits it)."""
+    return bool((trained_preset(policy_dir) or {}).get("stage_b_holds", False))
 
 
 def check_camera(cfg, policy_dir, where: str) -> None:
@@ -183,9 +203,11 @@ def check_camera(cfg, policy_dir, where: str) -> None:
 def load_trained_policy(policy_dir, store: EpisodeStore, conditioning="auto", cfg=None):
     """A frozen :class:`vla_bridge.policy.TorchVLAPolicy` from a stage B directory (its ``final`` if present).
     ``cfg``: the pipeline config whose frames the policy will see; refused (:func:`check_camera`) when its
-    camera is not the one the policy was trained on."""
+    camera is not the one the policy was trained on. ``policy.empty_holds``: :func:`trained_on_holds`."""
     from vla_bridge import stages
 
     if cfg is not None:
         check_camera(cfg, policy_dir, "load_trained_policy")
-    return stages.load_frozen_policy(policy_dir, store.stats, {"h1": "d1", "m2": "d2"}[store.dataset], conditioning)
+    policy = stages.load_frozen_policy(policy_dir, store.stats, {"h1": "d1", "m2": "d2"}[store.dataset], conditioning)
+    policy.empty_holds = trained_on_holds(policy_dir)  # the oracle's instruction in the holds (causal_rollout)
+    return policy

@@ -24,8 +24,10 @@ def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, en
     """Roll out ``policy`` (host-called, e.g. TorchVLAPolicy) on episodes ``eps`` for each modality variant.
 
     All variants of all episodes run in the same batched passes (episodes are replicated per variant and the
-    modality flags ride along in the batch). ``spike_norm_s``: the encoder's spike-rate normalisation
-    (``PipelineConfig.spike_norm_s``, as it was trained; only read with an encoder). Returns {variant:
+    modality flags ride along in the batch). A policy whose ``empty_holds`` is True (trained on the holds:
+    :func:`brainvla_jax.stages.policy.load_trained_policy`) gets the empty instruction there. ``spike_norm_s``:
+    the encoder's spike-rate normalisation (``PipelineConfig.spike_norm_s``, as it was trained; only read with an
+    encoder). Returns {variant:
     (episodes, rollout output dict)} with numpy arrays trimmed to the real episodes.
     """
     from brainvla_jax import rollout
@@ -55,7 +57,8 @@ def causal_rollout(store: EpisodeStore, eps: np.ndarray, policy, encode=None, en
         batch, _ = rollout.pack_episodes([e for _, e in chunk_items], spikes, env.make_init,
                                          flags=flags_all[bi * batch_size:(bi + 1) * batch_size],
                                          max_spikes=max_spikes, n_units=store.n_units,
-                                         spike_norm_s=spike_norm_s if encode is not None else 0.0)
+                                         spike_norm_s=spike_norm_s if encode is not None else 0.0,
+                                         empty_holds=bool(getattr(policy, "empty_holds", False)))
         batch, n_real = rollout.pad_batch(batch, batch_size if n_batches > 1 else 1)
         o = run(policy, enc_params, env.params, rollout.shard_batch(batch, None), progress=progress)
         outs.append(jax_tree_numpy(o, n_real))
