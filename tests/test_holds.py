@@ -123,3 +123,31 @@ def test_the_loader_reads_whether_a_policy_trained_on_the_holds(debug_policy_m2,
     for bad in (-2, len(table)):
         with pytest.raises(ValueError, match=rf"instruction ids \[{bad}\] outside the table"):
             new._instruction_strings(np.array([bad]))
+
+
+def test_the_hold_report_splits_the_residual_between_the_holds_and_the_segments():
+    """``benchmarks/method_stage_b/holds.py``'s arithmetic on two hand-made episodes: predictions exact on the
+    instructed bins and off in the holds give R² 1 on the instructed bins, the whole residual to the holds, and R² 1
+    again once the holds' predictions are zeroed (their recorded actions are 0); unscored bins count nowhere."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "method_stage_b" / "holds.py"
+    spec = importlib.util.spec_from_file_location("holds_bench", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(0)
+    eps, acts = [], np.zeros((2, 12, 2))
+    for i in range(2):
+        ids = np.array([-1] * 4 + [0] * 8)
+        a = np.where(ids[:, None] >= 0, rng.normal(size=(12, 2)), 0.0)
+        ev = np.ones(12, bool)
+        ev[0] = False  # an unscored hold bin: its (wild) prediction must not count
+        eps.append(dict(length=12, eval_mask=ev, action=a, bin_instruction_id=ids))
+        acts[i] = a
+        acts[i, :4] = 0.5
+        acts[i, 0] = 99.0
+    rep = mod.hold_report(eps, acts)
+    assert rep["hold_share"] == pytest.approx(6 / 22)
+    assert rep["r2_instructed"] == pytest.approx(1.0) and rep["r2_holds_zeroed"] == pytest.approx(1.0)
+    assert rep["r2"] < 0.95 and rep["hold_residual_share"] == pytest.approx([1.0, 1.0])
