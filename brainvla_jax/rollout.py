@@ -136,13 +136,12 @@ def pack_episodes(episodes: list[dict], spikes_by_session: dict[str, Any], make_
         ids = np.asarray(e.get("bin_instruction_id", np.full(int(e["length"]), -1)), np.int64)
         # bins without an instruction (inter-trial states): carry the last one forward, else the next (ours)
         valid = np.nonzero(ids >= 0)[0]
+        qb = np.minimum(np.arange(Q) * chunk, len(ids) - 1)  # each query's bin
         if empty_holds:
-            instr[i] = ids[np.minimum(np.arange(Q) * chunk, len(ids) - 1)]
+            instr[i] = ids[qb]
         elif len(valid):
             last = np.maximum.accumulate(np.where(ids >= 0, np.arange(len(ids)), -1))
-            fill = np.where(last >= 0, ids[np.maximum(last, 0)], ids[valid[0]])
-            qb = np.minimum(np.arange(Q) * chunk, len(ids) - 1)
-            instr[i] = fill[qb]
+            instr[i] = np.where(last >= 0, ids[np.maximum(last, 0)], ids[valid[0]])[qb]
     inits = [make_init(e) for e in episodes]
     init = jax.tree.map(lambda *xs: np.stack(xs), *inits)
     if flags is None:

@@ -201,7 +201,9 @@ class TorchVLAPolicy:
                              "(-1: no instruction, the empty prompt).")
         # -1 (the stores' "no task instruction"): the empty instruction, what a stage-B policy trained on the
         # holds (PipelineConfig.stage_b_holds) saw there
-        return [self.instructions[int(i)] if i >= 0 else "" for i in ids]
+        from brainvla_jax.data.instructions import instruction_texts
+
+        return instruction_texts(self.instructions, ids)
 
     # inference -------------------------------------------------------------------------------------------------
     @torch.no_grad()

@@ -23,6 +23,7 @@ def hold_report(episodes: list[dict], actions: np.ndarray) -> dict:
     """R² of rolled-out ``actions`` [E, T, A] against the episodes' recorded ones on their scored bins: all, the
     instructed bins only, the holds' predictions set to zero; the holds' share of the bins and of the residual."""
     from brainvla_jax import metrics
+    from brainvla_jax.evaluate import _r2_per_dim
 
     ys, ps, hs = [], [], []
     for i, e in enumerate(episodes):
@@ -35,8 +36,7 @@ def hold_report(episodes: list[dict], actions: np.ndarray) -> dict:
     r2 = lambda a, b: float(metrics.r2_variance_weighted(a, b))  # noqa: E731
     res = ((y - p) ** 2).sum(0)
     return dict(hold_share=float(h.mean()), r2=r2(y, p), r2_instructed=r2(y[~h], p[~h]), r2_holds_zeroed=r2(y, zeroed),
-                per_dim_r2=[r2(y[:, d:d + 1], p[:, d:d + 1]) for d in range(y.shape[1])],
-                per_dim_r2_holds_zeroed=[r2(y[:, d:d + 1], zeroed[:, d:d + 1]) for d in range(y.shape[1])],
+                per_dim_r2=_r2_per_dim(y, p), per_dim_r2_holds_zeroed=_r2_per_dim(y, zeroed),
                 hold_residual_share=(((y[h] - p[h]) ** 2).sum(0) / np.maximum(res, 1e-12)).tolist())
 
 

@@ -17,7 +17,7 @@ grasp dims run 0..1). D2 positions are ``(index, mrs)`` in [0, 1] with 0 = exten
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -96,6 +96,16 @@ def _dataset_key(dataset: str) -> str:
 def instructions(dataset: str) -> tuple[str, ...]:
     """All instruction strings of ``dataset`` ('d1'/'h1' or 'd2'/'m2'); an id is the index in this tuple."""
     return _BY_DATASET[_dataset_key(dataset)]
+
+
+def instruction_texts(table: Sequence[str], ids) -> list[str]:
+    """The strings of instruction ``ids`` in ``table``; id -1 (the stores' "no task instruction": a hold between
+    task segments) is the empty instruction "" (never Python's last element).
+
+    >>> instruction_texts(("a", "b"), [1, -1, 0])
+    ['b', '', 'a']
+    """
+    return [table[int(i)] if i >= 0 else "" for i in np.asarray(ids).reshape(-1)]
 
 
 def instruction_id(dataset: str, text: str) -> int:

@@ -72,6 +72,7 @@ def episode_steps(store: EpisodeStore, k: int, L: int, renderer=None, strings=()
     instruction (T strings), eval_mask [T], unit / time / type / token_mask [T, L], and the episode's
     session, trial, split, start_bin."""
     from brainvla_jax.data import windows
+    from brainvla_jax.data.instructions import instruction_texts
 
     e = store.episode(k)
     T, a = int(e["length"]), int(e["start_bin"])
@@ -81,7 +82,7 @@ def episode_steps(store: EpisodeStore, k: int, L: int, renderer=None, strings=()
     ins = np.asarray(e["bin_instruction_id"], np.int64)
     out = dict(state=np.asarray(e["pose"], np.float32), action=np.asarray(e["action"], np.float32),
                chunk=np.asarray(e["chunk"], np.float32), chunk_mask=np.asarray(e["chunk_mask"], bool),
-               instruction_id=ins, instruction=[strings[i] if i >= 0 else "" for i in ins],
+               instruction_id=ins, instruction=instruction_texts(strings, ins),
                eval_mask=np.asarray(e["eval_mask"], bool), unit=tok.unit, time=tok.time, type=tok.type,
                token_mask=tok.mask, session=e["session"], trial=int(e["trial"]), split=e["split"], start_bin=a)
     if renderer is not None:

@@ -58,7 +58,7 @@ def stage_b_batches(store: EpisodeStore, batch_size: int, seed: int = 0, fractio
     table = instr.instructions(store.dataset)
 
     def strings(ids) -> list[str]:
-        return [table[i] if i >= 0 else "" for i in np.asarray(ids)]  # -1: a hold, no task instruction
+        return instr.instruction_texts(table, ids)  # -1: a hold, no task instruction: ""
 
     names = ("pose", "chunk", "instruction_id", "qpos", "mocap_pos")
     norm = scene_state_norm(store) if with_state else None
