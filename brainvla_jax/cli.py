@@ -113,7 +113,7 @@ def _pipeline(preset: str):
 
 
 @app.command()
-def synth(preset: str = typer.Option("tiny", help="simulator preset: debug | tiny | full"),
+def synth(preset: str = typer.Option("tiny", help="simulator preset: debug | tiny | small | full"),
           out: Path = typer.Option(Path("runs/data"), help="root folder of the DANDI-shaped tree"),
           dataset: SynthDataset = typer.Option("both"),
           seed: int = typer.Option(0, min=0, help="simulator seed (deterministic)")):

@@ -265,7 +265,12 @@ _TINY = PipelineConfig("tiny-d1", "h1", "tiny", "tiny", "tiny", stage_b_steps=15
 # quickstart; `brainvla quickstart --preset small`.
 # (ours) small-d1 also trains stage B on the holds (PipelineConfig.stage_b_holds): eight seeds each on the lent
 # card, its oracle R² 0.56 -> 0.64 and SR 0.55 -> 0.65.
-_SMALL = dataclasses.replace(_TINY, name="small-d1", stage_b_steps=3000, stage_b_pool=1 << 16, stage_b_holds=True)
+# (ours) small trains on the "small" synthetic tree: tiny's validation and test sessions and every one of the
+# paper's training sessions (H1 10 instead of 3, M2 6 instead of 3). On the lent card (six seeds per arm, D1, with
+# the holds) the oracle rose 0.64 / 0.65 -> 0.70 / 0.79 (docs/method.md "Session 2026-12-24 (20)"): the positional
+# failures were a policy that had seen 46 reaches.
+_SMALL = dataclasses.replace(_TINY, name="small-d1", synth="small", stage_b_steps=3000, stage_b_pool=1 << 16,
+                             stage_b_holds=True)
 # (ours) D2 of the CPU presets: stage B trains half of its samples on the empty instruction (docs/method.md,
 # "Instruction dropout"). D2's frames show the trial's target markers; trained with every instruction the tiny
 # policy read the goal from the words alone (the empty instruction: SR 0.12) and BrainVLA, whose latents stand in

@@ -60,7 +60,7 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     t0 = time.time()
     data = out / "data"
     if not (data / "brainvla_synthetic.json").exists():
-        synth = get_pipeline(FAMILIES[preset][datasets[0]]).synth  # "small" runs on the tiny tree
+        synth = get_pipeline(FAMILIES[preset][datasets[0]]).synth  # one tree for both datasets
         synthetic.write_synthetic(data, preset=synth, datasets=tuple(datasets), seed=seed, progress=progress)
     tick("synth", t0)
     if parallel is None:

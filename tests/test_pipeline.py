@@ -85,9 +85,10 @@ def test_oracle_and_brain_rollout_reports(debug_stores, policy_dir, tmp_path):
 
 
 def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(debug_stores, tmp_path, monkeypatch):
-    """``small-d1/-d2`` differ from ``tiny-d1/-d2`` only in stage B's pool (every training sample: the tiny
-    stores hold 11,192 / 13,381) and step budget, and small-d1 also in training on the holds (session 19);
-    ``quickstart --preset small`` writes the *tiny* synthetic tree and trains the small presets on it."""
+    """``small-d1/-d2`` differ from ``tiny-d1/-d2`` only in the synthetic tree (every paper training session;
+    session 20), stage B's pool (every training sample: the small stores hold 36,848 / 26,714) and step budget, and
+    small-d1 also in training on the holds (session 19); ``quickstart --preset small`` writes the *small* synthetic
+    tree and trains the small presets on it."""
     from brainvla_jax.data import synthetic
     from brainvla_jax.data.episodes import EpisodeStore
     from brainvla_jax.data.samples import StoreSampler
@@ -96,8 +97,9 @@ def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(de
     for ds in ("d1", "d2"):
         tiny, small = get_pipeline(f"tiny-{ds}"), get_pipeline(f"small-{ds}")
         differ = {f.name for f in dataclasses.fields(tiny) if getattr(tiny, f.name) != getattr(small, f.name)}
-        assert differ == {"name", "stage_b_steps", "stage_b_pool"} | ({"stage_b_holds"} if ds == "d1" else set())
-        assert small.stage_b_pool >= 4 * 13_381 and small.stage_b_steps > tiny.stage_b_steps
+        assert differ == {"name", "synth", "stage_b_steps", "stage_b_pool"} | ({"stage_b_holds"} if ds == "d1" else set())
+        assert (tiny.synth, small.synth) == ("tiny", "small")
+        assert small.stage_b_pool >= 36_848 and small.stage_b_steps > tiny.stage_b_steps
     with EpisodeStore(debug_stores["m2"]) as s:  # the pool is capped at the training set: every sample once
         n = len(StoreSampler(s, "train", 8, seed=0))
         batch = policy_stage.stage_b_batches(s, 4, cfg=dataclasses.replace(get_pipeline("small-d2"),
@@ -121,7 +123,7 @@ def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(de
     monkeypatch.setattr(build, "build_store", fake_build)
     with pytest.raises(_Stop):
         pipeline.quickstart(tmp_path / "q", preset="small", datasets=["m2"], progress=False)
-    assert seen["synth"] == "tiny"
+    assert seen["synth"] == "small"
     with pytest.raises(ValueError, match="'tiny', 'small' or 'debug'"):
         pipeline.quickstart(tmp_path / "q2", preset="smal", progress=False)
 

@@ -212,6 +212,11 @@ def test_presets_and_config_errors():
     tiny = syn.PRESETS["tiny"]
     assert (len(tiny.h1_train), len(tiny.h1_val), len(tiny.h1_test)) == (3, 1, 2)
     assert (len(tiny.m2_train), len(tiny.m2_val), len(tiny.m2_test)) == (3, 1, 2)
+    small = syn.PRESETS["small"]  # every paper training session, tiny's validation and test sessions
+    assert (small.h1_train, small.m2_train) == (splits.PAPER_TRAIN["h1"], splits.PAPER_TRAIN["m2"])
+    assert (len(small.h1_train), len(small.m2_train)) == (10, 6)
+    assert all(getattr(small, f"{d}_{k}") == getattr(tiny, f"{d}_{k}") for d in ("h1", "m2") for k in ("val", "test"))
+    assert (small.h1_duration_s, small.m2_duration_s) == (tiny.h1_duration_s, tiny.m2_duration_s)
     with pytest.raises(ValueError, match=r"SynthConfig.h1_val: expected sessions of .*found '19250101T111740'"):
         syn.SynthConfig(name="x", h1_train=(), h1_val=("19250101T111740",), h1_test=(), m2_train=(), m2_val=(),
                         m2_test=(), h1_duration_s=20, m2_duration_s=20)
@@ -245,3 +250,26 @@ def test_discover_on_written_tree(tree):
     assert s.session_ids("train") == ["19250101T111740"]
     assert s.session_ids("val") == ["19250108T111022"]
     assert s.session_ids("test") == ["19250209T112327"]
+
+
+def test_a_sessions_recordings_do_not_depend_on_the_other_sessions_written(tmp_path):
+    """The presets share validation and test sessions (small = tiny + more training sessions), so that their rows
+    compare on the same held-out data: a session's file is the same whichever other sessions the tree holds."""
+    import dataclasses
+
+    few = syn.SynthConfig(name="few", h1_train=("19250101T111740",), h1_val=("19250108T111022",),
+                          h1_test=("19250209T112327",), m2_train=("2020-10-19-Run1",), m2_val=("2020-10-27-Run2",),
+                          m2_test=("2020-11-24-Run2",), h1_duration_s=12.0, m2_duration_s=6.0, minival=False)
+    more = dataclasses.replace(few, name="more", h1_train=few.h1_train + ("19250113T120811", "19250115T110633"),
+                               m2_train=few.m2_train + ("2020-10-20-Run1",))
+    a = syn.write_synthetic(tmp_path / "few", preset=few, progress=False)
+    b = syn.write_synthetic(tmp_path / "more", preset=more, progress=False)
+    for d in ("h1", "m2"):
+        assert len(b[d]) == len(a[d]) + (2 if d == "h1" else 1)
+        same = {p.name: p for p in b[d]}
+        for p in a[d]:
+            x, y = load_recording(p), load_recording(same[p.name])
+            assert x.session_id == y.session_id
+            np.testing.assert_array_equal(x.spike_times, y.spike_times)
+            np.testing.assert_array_equal(x.spike_units, y.spike_units)
+            np.testing.assert_array_equal(x.velocity, y.velocity)

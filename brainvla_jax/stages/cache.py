@@ -120,7 +120,7 @@ def ensure_data(ctx: Context, ds: str) -> Path:
         return Path(ctx.data)
     if ctx.family == "paper":
         raise ValueError("--preset paper needs --data: the FALCON H1/M2 download (DANDI 000954 / 000953); "
-                         "synthetic data is for --preset debug|tiny.")
+                         "synthetic data is for --preset debug|tiny|small.")
     from brainvla_jax.data import splits, synthetic
 
     root = ctx.out / "data"
@@ -129,7 +129,10 @@ def ensure_data(ctx: Context, ds: str) -> Path:
         _check_stamp(root, stamp, {"synth": ctx.family, "seed": ctx.seed}, "synthetic data")
     if ds not in stamp.get("datasets", []) or not (root / splits.DANDISET[ds]).is_dir():
         t0 = time.time()
-        synthetic.write_synthetic(root, preset=ctx.family, datasets=(ds,), seed=ctx.seed, progress=ctx.progress)
+        from brainvla_jax.config import get_pipeline
+
+        synth = get_pipeline(FAMILIES[ctx.family][ds]).synth  # the family's simulator preset (debug, tiny, small)
+        synthetic.write_synthetic(root, preset=synth, datasets=(ds,), seed=ctx.seed, progress=ctx.progress)
         stamp = dict(synth=ctx.family, seed=ctx.seed, datasets=sorted(set(stamp.get("datasets", [])) | {ds}))
         write_stamp(root, stamp)
         log(ctx, f"{ds}: synthetic data ({ctx.family}) in {time.time() - t0:.1f} s")
@@ -191,7 +194,7 @@ def preflight(ctx: Context, policies: Sequence[bool] = (True,)):
         if ctx.family == "paper" and ctx.data is None and ds not in ctx.stores \
                 and not (ctx.dir(ds) / "episodes.h5").is_file():
             raise ValueError("--preset paper needs --data: the FALCON H1/M2 download (DANDI 000954 / 000953); "
-                             "synthetic data is for --preset debug|tiny.")
+                             "synthetic data is for --preset debug|tiny|small.")
 
 
 def cached(ctx: Context, ds: str, d: Path, marker: Path, want: dict, what: str) -> bool:
