@@ -8,6 +8,7 @@ per-stage commands and the experiment scripts call the same stage functions.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -59,9 +60,15 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
 
     t0 = time.time()
     data = out / "data"
-    if not (data / "brainvla_synthetic.json").exists():
-        synth = get_pipeline(FAMILIES[preset][datasets[0]]).synth  # one tree for both datasets
+    synth = get_pipeline(FAMILIES[preset][datasets[0]]).synth  # one tree for both datasets
+    manifest = data / "brainvla_synthetic.json"
+    if not manifest.exists():
         synthetic.write_synthetic(data, preset=synth, datasets=tuple(datasets), seed=seed, progress=progress)
+    else:  # reuse a tree only if it is this preset's: small and tiny share their test sessions, not their training
+        had = json.loads(manifest.read_text()).get("preset", {}).get("name")
+        if had != synth:
+            raise ValueError(f"{data} holds the {had!r} synthetic tree, but --preset {preset} trains on the {synth!r} "
+                             f"one; use another --out, or remove {data} to write it anew.")
     tick("synth", t0)
     if parallel is None:
         parallel = len(datasets) > 1 and (os.cpu_count() or 1) >= PARALLEL_MIN_CPUS

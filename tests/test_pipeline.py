@@ -114,7 +114,7 @@ def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(de
     def fake_synth(root, preset, **kw):
         seen["synth"] = preset
         root.mkdir(parents=True, exist_ok=True)
-        (root / "brainvla_synthetic.json").write_text("{}")
+        (root / "brainvla_synthetic.json").write_text(json.dumps({"preset": {"name": preset}}))
 
     def fake_build(data, ds, store, **kw):
         raise _Stop
@@ -124,6 +124,13 @@ def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(de
     with pytest.raises(_Stop):
         pipeline.quickstart(tmp_path / "q", preset="small", datasets=["m2"], progress=False)
     assert seen["synth"] == "small"
+    # a tree of another preset in OUT/data is refused, not silently trained on (small and tiny share test sessions)
+    (tmp_path / "q3" / "data").mkdir(parents=True)
+    (tmp_path / "q3" / "data" / "brainvla_synthetic.json").write_text(json.dumps({"preset": {"name": "tiny"}}))
+    with pytest.raises(ValueError, match="holds the 'tiny' synthetic tree, but --preset small trains on the 'small'"):
+        pipeline.quickstart(tmp_path / "q3", preset="small", datasets=["m2"], progress=False)
+    with pytest.raises(_Stop):  # the same tree is reused
+        pipeline.quickstart(tmp_path / "q", preset="small", datasets=["m2"], progress=False)
     with pytest.raises(ValueError, match="'tiny', 'small' or 'debug'"):
         pipeline.quickstart(tmp_path / "q2", preset="smal", progress=False)
 
