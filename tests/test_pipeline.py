@@ -97,7 +97,8 @@ def test_small_preset_is_tiny_with_every_training_sample_and_a_longer_stage_b(de
     for ds in ("d1", "d2"):
         tiny, small = get_pipeline(f"tiny-{ds}"), get_pipeline(f"small-{ds}")
         differ = {f.name for f in dataclasses.fields(tiny) if getattr(tiny, f.name) != getattr(small, f.name)}
-        assert differ == {"name", "synth", "stage_b_steps", "stage_b_pool"} | ({"stage_b_holds"} if ds == "d1" else set())
+        holds = {"stage_b_holds"} if ds == "d1" else set()
+        assert differ == {"name", "synth", "stage_b_steps", "stage_b_pool"} | holds
         assert (tiny.synth, small.synth) == ("tiny", "small")
         assert small.stage_b_pool >= 36_848 and small.stage_b_steps > tiny.stage_b_steps
     with EpisodeStore(debug_stores["m2"]) as s:  # the pool is capped at the training set: every sample once

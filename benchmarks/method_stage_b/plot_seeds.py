@@ -24,7 +24,8 @@ def arm_rows(spec: str) -> tuple[str, list[dict]]:
     rows = [json.loads(line) for f in files.split(",") for line in open(f) if line.strip()]
     rows = [r for r in rows if re.search(pattern, r["name"]) and (not preset or r["preset"] == preset[0])]
     if not rows:
-        raise SystemExit(f"arm {label!r}: no row of {files} matches name {pattern!r}{' and preset ' + preset[0] if preset else ''}")
+        also = f" and preset {preset[0]!r}" if preset else ""
+        raise SystemExit(f"arm {label!r}: no row of {files} matches name {pattern!r}{also}")
     return label, rows
 
 

@@ -105,11 +105,12 @@ PRESETS: dict[str, SynthConfig] = {
         m2_test=("2020-10-30-Run1", "2020-11-24-Run2"),
         h1_duration_s=90.0, m2_duration_s=90.0,
     ),
-    # (ours) tiny's validation and test sessions, and every one of the paper's training sessions (H1 10 over 7 days,
-    # M2 6 over 4) instead of tiny's 3, at tiny's 90 s: 3.3x / 2x the training trials, the training days spanning
-    # the drift up to the validation day. The recordings of a session do not depend on which others are written
-    # (every session and day draws from its own seeded stream), so small's validation and test sessions are
-    # tiny's, bit for bit. `brainvla quickstart --preset small` (docs/method.md "Session 2026-12-24 (20)").
+    # (ours) tiny's validation and test sessions, and every one of the paper's training sessions (H1 10 over 6 days,
+    # M2 6 over 4) instead of tiny's 3, at tiny's 90 s: 3.3x / 2x the training trials, the last training day 6 / 2
+    # days before the first test day (tiny's: 18 / 3). The recordings of a session do not depend on which others
+    # are written (every session and day draws from its own seeded stream), so small's validation and test
+    # sessions are tiny's, bit for bit. `brainvla quickstart --preset small` (docs/method.md "Session 2026-12-24
+    # (20)").
     "small": SynthConfig(
         name="small",
         h1_train=sp.PAPER_TRAIN["h1"],
