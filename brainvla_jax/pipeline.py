@@ -29,7 +29,8 @@ def quickstart(out, preset: str = "tiny", datasets=("h1", "m2"), progress: bool 
     NDT2-style, NoMAD-inspired, SPINT, NDT3-style) on the same test sessions.
 
     preset "tiny" runs the pipeline presets tiny-d1 / tiny-d2 on the simulator's tiny tree ("small": small-d1 /
-    small-d2, the same tree with stage B's larger pool and budget, docs/method.md); "debug" is the
+    small-d2 on the small tree — tiny's test sessions, every paper training session — with stage B's larger pool
+    and budget, docs/method.md); "debug" is the
     seconds-scale version the tests run. Writes ``table1.md/.csv`` (Table 1 with the oracle row, and the
     instruction retrieval under it in the Markdown), ``report.json`` (rows, retrieval, timings) and per-stage
     folders.

@@ -1,7 +1,7 @@
 """Argument plumbing of the experiment scripts: preset families, ``--datasets``/``--store``-style arguments, the
 :class:`~brainvla_jax.stages.cache.Context` built from them, and the table row / JSON glue of each script.
 
-Every script takes ``--preset debug|tiny|paper``: a *family* that resolves per dataset to the pipeline presets
+Every script takes ``--preset debug|tiny|small|paper``: a *family* that resolves per dataset to the pipeline presets
 (``tiny`` -> ``tiny-d1`` for H1 / D1 and ``tiny-d2`` for M2 / D2, ``paper`` -> ``paper-d1``/``paper-d2``,
 ``debug`` -> ``debug``/``debug-d2``).
 
@@ -108,11 +108,11 @@ def make_parser(description: str, datasets: str = "h1,m2", stages: Sequence[str]
     """The arguments every experiment script shares (each script adds its own)."""
     ap = argparse.ArgumentParser(description=description,
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--preset", default="tiny", help="debug | tiny | paper (-> pipeline presets *-d1 / *-d2)")
+    ap.add_argument("--preset", default="tiny", help="debug | tiny | small | paper (-> pipeline presets *-d1 / *-d2)")
     ap.add_argument("--out", required=True, type=Path,
                     help="output folder (shared by the scripts: trained stages are cached and reused there)")
     ap.add_argument("--data", type=Path, default=None,
-                    help="FALCON root (DANDI download folder); absent: synthetic data (debug/tiny only)")
+                    help="FALCON root (DANDI download folder); absent: synthetic data (debug/tiny/small only)")
     ap.add_argument("--base", type=Path, default=None, help="local OpenVLA-7B HF directory (paper preset)")
     ap.add_argument("--datasets", default=datasets, help="comma-separated: h1 (D1), m2 (D2)")
     for s in stages:
