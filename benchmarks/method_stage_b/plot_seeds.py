@@ -38,13 +38,13 @@ def main(out: str, *specs: str) -> None:
     arms = [arm_rows(s) for s in specs]
     fig, axes = plt.subplots(1, 2, figsize=(12, 0.6 * len(arms) + 2), sharey=True)
     for k, (label, rows) in enumerate(arms):
-        for ax, key in zip(axes, ("r2", "sr")):
-            v = np.array([r[key] for r in rows])
+        vals = {key: np.array([r[key] for r in rows]) for key in ("r2", "sr")}
+        for ax, v in zip(axes, vals.values()):
             ax.plot(v, np.full(len(v), k) + np.linspace(-0.12, 0.12, len(v)), "o", ms=5, alpha=0.7, color=f"C{k}")
             ax.plot([v.mean()] * 2, [k - 0.3, k + 0.3], color=f"C{k}", lw=2)
-        r2, sr = (np.array([r[key] for r in rows]) for key in ("r2", "sr"))
-        print(f"{label}: n={len(rows)} R² {r2.mean():.3f} ± {r2.std(ddof=1) if len(rows) > 1 else 0:.3f}, "
-              f"SR {sr.mean():.3f} ± {sr.std(ddof=1) if len(rows) > 1 else 0:.3f}")
+        sd = {key: v.std(ddof=1) if len(v) > 1 else 0.0 for key, v in vals.items()}
+        print(f"{label}: n={len(rows)} R² {vals['r2'].mean():.3f} ± {sd['r2']:.3f}, "
+              f"SR {vals['sr'].mean():.3f} ± {sd['sr']:.3f}")
     axes[0].set_yticks(range(len(arms)), [a[0] for a in arms])
     axes[0].set_xlabel("oracle R² (held-out test, closed loop)")
     axes[1].set_xlabel("oracle SR (held-out test, closed loop)")

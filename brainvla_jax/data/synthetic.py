@@ -105,22 +105,6 @@ PRESETS: dict[str, SynthConfig] = {
         m2_test=("2020-10-30-Run1", "2020-11-24-Run2"),
         h1_duration_s=90.0, m2_duration_s=90.0,
     ),
-    # (ours) tiny's validation and test sessions, and every one of the paper's training sessions (H1 10 over 6 days,
-    # M2 6 over 4) instead of tiny's 3, at tiny's 90 s: 3.3x / 2x the training trials, the last training day 6 / 2
-    # days before the first test day (tiny's: 18 / 3). The recordings of a session do not depend on which others
-    # are written (every session and day draws from its own seeded stream), so small's validation and test
-    # sessions are tiny's, bit for bit. `brainvla quickstart --preset small` (docs/method.md "Session 2026-12-24
-    # (20)").
-    "small": SynthConfig(
-        name="small",
-        h1_train=sp.PAPER_TRAIN["h1"],
-        h1_val=("19250108T111022",),
-        h1_test=("19250126T113454", "19250209T112327"),
-        m2_train=sp.PAPER_TRAIN["m2"],
-        m2_val=("2020-10-27-Run2",),
-        m2_test=("2020-10-30-Run1", "2020-11-24-Run2"),
-        h1_duration_s=90.0, m2_duration_s=90.0,
-    ),
     "full": SynthConfig(
         name="full",
         h1_train=sp.PAPER_TRAIN["h1"], h1_val=sp.PAPER_VAL["h1"], h1_test=sp.PAPER_TEST["h1"],
@@ -128,6 +112,15 @@ PRESETS: dict[str, SynthConfig] = {
         h1_duration_s=300.0, m2_duration_s=480.0, save_rates=False,
     ),
 }
+
+# (ours) tiny's validation and test sessions, and every one of the paper's training sessions (H1 10 over 6 days,
+# M2 6 over 4) instead of tiny's 3, at tiny's 90 s: 3.3x / 2x the training trials, the last training day 6 / 2
+# days before the first test day (tiny's: 18 / 3). The recordings of a session do not depend on which others
+# are written (every session and day draws from its own seeded stream), so small's validation and test
+# sessions are tiny's, bit for bit. `brainvla quickstart --preset small` (docs/method.md "Session 2026-12-24
+# (20)").
+PRESETS["small"] = dataclasses.replace(PRESETS["tiny"], name="small", h1_train=sp.PAPER_TRAIN["h1"],
+                                       m2_train=sp.PAPER_TRAIN["m2"])
 
 
 def get_config(preset: str | SynthConfig) -> SynthConfig:

@@ -129,9 +129,7 @@ def ensure_data(ctx: Context, ds: str) -> Path:
         _check_stamp(root, stamp, {"synth": ctx.family, "seed": ctx.seed}, "synthetic data")
     if ds not in stamp.get("datasets", []) or not (root / splits.DANDISET[ds]).is_dir():
         t0 = time.time()
-        from brainvla_jax.config import get_pipeline
-
-        synth = get_pipeline(FAMILIES[ctx.family][ds]).synth  # the family's simulator preset (debug, tiny, small)
+        synth = ctx.cfg(ds).synth  # the family's simulator preset (debug, tiny, small)
         synthetic.write_synthetic(root, preset=synth, datasets=(ds,), seed=ctx.seed, progress=ctx.progress)
         stamp = dict(synth=ctx.family, seed=ctx.seed, datasets=sorted(set(stamp.get("datasets", [])) | {ds}))
         write_stamp(root, stamp)
